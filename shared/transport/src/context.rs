@@ -1,0 +1,248 @@
+//! The per-process transport: namespace → iceoryx2 config → node → typed ports.
+
+use crate::{Delivery, Error, Namespace, Publisher, ReadMode, Result, Stream, Subscriber};
+use iceoryx2::config::Config;
+use iceoryx2::prelude::*;
+use iceoryx2::service::builder::publish_subscribe::{
+    PublishSubscribeOpenError, PublishSubscribeOpenOrCreateError,
+};
+use iceoryx2::service::port_factory::{event, publish_subscribe};
+use r3dp_schemas::WireHeader;
+use std::path::PathBuf;
+
+/// Payload alignment of every stream: lets receivers view tensors as `&[f32]` (and SIMD loads) in place.
+const PAYLOAD_ALIGNMENT: usize = 64;
+/// Samples a subscriber may hold at once (the one being processed plus one just received).
+const MAX_BORROWED: usize = 2;
+
+/// Options of one port. The service is created by whichever side comes first, with these QoS; the other
+/// side must ask for the same [`Delivery`].
+#[derive(Debug, Clone, Copy)]
+pub struct PortOptions {
+    /// Largest payload a publisher will loan, bytes. Shared memory for the worst case is reserved up
+    /// front from this (see the iceoryx2 notes on sizing). Ignored by subscribers.
+    pub max_payload_bytes: usize,
+    /// Delivery semantics; `None` means [`Stream::realtime_delivery`].
+    pub delivery: Option<Delivery>,
+    /// Subscribers the service admits. Default 4 (slow encoder, fast encoder, fuser, recorder).
+    pub max_subscribers: usize,
+}
+
+impl PortOptions {
+    /// Options for a publisher of payloads up to `max_payload_bytes`.
+    pub fn new(max_payload_bytes: usize) -> Self {
+        Self {
+            max_payload_bytes,
+            delivery: None,
+            max_subscribers: 4,
+        }
+    }
+
+    /// Overrides the stream's default delivery.
+    pub fn delivery(mut self, delivery: Delivery) -> Self {
+        self.delivery = Some(delivery);
+        self
+    }
+
+    /// Sets how many subscribers the service admits.
+    pub fn max_subscribers(mut self, n: usize) -> Self {
+        self.max_subscribers = n.max(1);
+        self
+    }
+}
+
+impl Default for PortOptions {
+    fn default() -> Self {
+        Self::new(0)
+    }
+}
+
+/// One process's view of a pipeline namespace: its iceoryx2 node and configuration.
+///
+/// Ports are `!Send` (iceoryx2's `ipc::Service`), so a `Transport` and its ports stay on one thread.
+pub struct Transport {
+    namespace: Namespace,
+    config: Config,
+    node: Node<ipc::Service>,
+}
+
+impl Transport {
+    /// Creates the node `node_name` in `namespace`, removes what dead processes left behind in it, and
+    /// installs the SIGINT/SIGTERM handler of [`crate::shutdown`].
+    pub fn new(namespace: &Namespace, node_name: &str) -> Result<Self> {
+        crate::shutdown::install()?;
+        let config = Self::config_for(namespace)?;
+        let setup = |what: String, source: Option<Box<dyn std::error::Error + Send + Sync>>| Error::Setup {
+            namespace: namespace.to_string(),
+            what,
+            source,
+        };
+        let name = NodeName::new(node_name)
+            .map_err(|e| setup(format!("invalid node name {node_name:?}"), Some(Box::new(e))))?;
+        let node = NodeBuilder::new()
+            .name(&name)
+            .config(&config)
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<ipc::Service>()
+            .map_err(|e| setup("cannot create iceoryx2 node".into(), Some(Box::new(e))))?;
+        let tp = Self {
+            namespace: namespace.clone(),
+            config,
+            node,
+        };
+        let cleaned = tp.cleanup_dead_nodes();
+        if cleaned > 0 {
+            tracing::info!(namespace = %namespace, cleaned, "removed resources of dead processes");
+        }
+        Ok(tp)
+    }
+
+    /// The iceoryx2 configuration of a namespace: prefix `r3dp_<ns>_` and root
+    /// `$R3DP_RUNTIME_DIR/<ns>/` (default `<tmp>/r3dp-iceoryx2/<ns>/`), dead-node cleanup on.
+    pub fn config_for(namespace: &Namespace) -> Result<Config> {
+        let bad = |what: String| Error::Setup {
+            namespace: namespace.to_string(),
+            what,
+            source: None,
+        };
+        let mut config = Config::default();
+        let prefix = format!("r3dp_{}_", namespace.as_str());
+        config.global.prefix = FileName::new(prefix.as_bytes())
+            .map_err(|e| bad(format!("prefix {prefix:?} is not a valid file name: {e:?}")))?;
+        let root = Self::runtime_root().join(namespace.as_str());
+        let root = format!("{}/", root.display());
+        config.global.set_root_path(
+            &Path::new(root.as_bytes())
+                .map_err(|e| bad(format!("root path {root:?} is not valid: {e:?}")))?,
+        );
+        config.global.node.cleanup_dead_nodes_on_creation = true;
+        config.global.node.cleanup_dead_nodes_on_destruction = true;
+        config.global.service.cleanup_dead_nodes_on_open = true;
+        Ok(config)
+    }
+
+    fn runtime_root() -> PathBuf {
+        std::env::var_os("R3DP_RUNTIME_DIR")
+            .map(PathBuf::from)
+            .unwrap_or_else(|| std::env::temp_dir().join("r3dp-iceoryx2"))
+    }
+
+    /// The namespace.
+    pub fn namespace(&self) -> &Namespace {
+        &self.namespace
+    }
+
+    /// Removes the resources of every dead node in this namespace; returns how many were cleaned.
+    pub fn cleanup_dead_nodes(&self) -> usize {
+        let mut cleaned = 0;
+        let _ = Node::<ipc::Service>::list(&self.config, |state| {
+            if let NodeState::Dead(view) = state
+                && view.try_remove_stale_resources().is_ok()
+            {
+                cleaned += 1;
+            }
+            CallbackProgression::Continue
+        });
+        cleaned
+    }
+
+    /// A publisher on `stream`.
+    pub fn publisher<H: WireHeader>(&self, stream: Stream, opts: PortOptions) -> Result<Publisher<H>> {
+        let name = self.namespace.service_name(stream);
+        let delivery = opts.delivery.unwrap_or(stream.realtime_delivery());
+        let (pubsub, event) = self.open_services::<H>(&name, delivery, opts.max_subscribers)?;
+        Publisher::create(name, pubsub, event, delivery, opts.max_payload_bytes, || {
+            self.node.blocking_cleanup_dead_nodes(std::time::Duration::from_millis(500));
+        })
+    }
+
+    /// A subscriber on `stream`, reading every sample in order or only the newest.
+    pub fn subscriber<H: WireHeader>(
+        &self,
+        stream: Stream,
+        mode: ReadMode,
+        opts: PortOptions,
+    ) -> Result<Subscriber<H>> {
+        let name = self.namespace.service_name(stream);
+        let delivery = opts.delivery.unwrap_or(stream.realtime_delivery());
+        let (pubsub, event) = self.open_services::<H>(&name, delivery, opts.max_subscribers)?;
+        Subscriber::create(name, pubsub, event, delivery, mode)
+    }
+
+    fn open_services<H: WireHeader>(
+        &self,
+        name: &str,
+        delivery: Delivery,
+        max_subscribers: usize,
+    ) -> Result<(
+        publish_subscribe::PortFactory<ipc::Service, [u8], H>,
+        event::PortFactory<ipc::Service>,
+    )> {
+        let open_err = |what, e: Box<dyn std::error::Error + Send + Sync>| Error::Open {
+            service: name.to_owned(),
+            what,
+            source: e,
+        };
+        let service_name = ServiceName::new(name).map_err(|e| open_err("parse the service name", Box::new(e)))?;
+        let (buffer, history, safe_overflow) = match delivery {
+            Delivery::Latest => (1, 1, true),
+            Delivery::Queue { depth } => (depth.max(1), 1, true),
+            Delivery::Lossless { depth } => (depth.max(1), 0, false),
+        };
+        let pubsub = self
+            .node
+            .service_builder(&service_name)
+            .publish_subscribe::<[u8]>()
+            .user_header::<H>()
+            .payload_alignment(Alignment::new(PAYLOAD_ALIGNMENT).expect("64 is a power of two"))
+            .enable_safe_overflow(safe_overflow)
+            .subscriber_max_buffer_size(buffer)
+            .history_size(history)
+            .subscriber_max_borrowed_samples(MAX_BORROWED)
+            .max_subscribers(max_subscribers)
+            .max_publishers(1)
+            .open_or_create();
+        let pubsub = match pubsub {
+            Ok(p) => p,
+            Err(PublishSubscribeOpenOrCreateError::PublishSubscribeOpenError(
+                PublishSubscribeOpenError::IncompatibleTypes,
+            )) => return Err(self.header_mismatch::<H>(name, &service_name)),
+            Err(e) => return Err(open_err("open or create the publish-subscribe service", Box::new(e))),
+        };
+        let event = self
+            .node
+            .service_builder(&service_name)
+            .event()
+            .max_notifiers(2)
+            .max_listeners(max_subscribers + 1)
+            .open_or_create()
+            .map_err(|e| open_err("open or create the event service", Box::new(e)))?;
+        Ok((pubsub, event))
+    }
+
+    /// Builds the error for an existing service with another header, naming both types.
+    fn header_mismatch<H: WireHeader>(&self, name: &str, service_name: &ServiceName) -> Error {
+        let (found, found_size) = match ipc::Service::details(
+            service_name,
+            &self.config,
+            MessagingPattern::PublishSubscribe,
+        ) {
+            Ok(Some(details)) => {
+                let t = details
+                    .static_details
+                    .publish_subscribe()
+                    .message_type_details()
+                    .user_header;
+                (t.type_name().to_string(), t.size())
+            }
+            _ => ("<unknown: service details unreadable>".to_owned(), 0),
+        };
+        Error::HeaderMismatch {
+            service: name.to_owned(),
+            expected: H::wire_type_name().to_owned(),
+            expected_size: size_of::<H>(),
+            found,
+            found_size,
+        }
+    }
+}
