@@ -37,7 +37,7 @@ mod tensor;
 
 pub use action::ActionChunkHeader;
 pub use frame::{FrameHeader, MAX_VIEWS, PixelFormat};
-pub use streams::{Delivery, Namespace, Stream};
+pub use streams::{Delivery, MAX_NAMESPACE_LEN, Namespace, Stream};
 pub use tensor::{DType, MAX_RANK, MAX_STAGES, MAX_TAPS, NO_FRAME, Stage, TensorHeader, TensorKind};
 
 use iceoryx2::prelude::ZeroCopySend;
@@ -47,7 +47,9 @@ use iceoryx2::prelude::ZeroCopySend;
 pub const SCHEMA_VERSION: u32 = 1;
 
 /// Per-message bookkeeping that the transport writes on send. First field of every header.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
+#[derive(
+    Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable,
+)]
 #[repr(C)]
 #[type_name("r3dp.MsgMeta.v1")]
 pub struct MsgMeta {

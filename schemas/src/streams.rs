@@ -7,10 +7,11 @@
 use crate::SchemaError;
 use std::sync::atomic::{AtomicU64, Ordering};
 
-/// Longest namespace; keeps `/dev/shm` file names well under the 255-byte limit.
-const MAX_NAMESPACE_LEN: usize = 40;
+/// Longest namespace. The namespace becomes part of iceoryx2's root path, and iceoryx2 puts its event
+/// sockets there: a Unix socket path has at most 107 bytes, of which the socket name takes up to 45.
+pub const MAX_NAMESPACE_LEN: usize = 32;
 
-/// A validated pipeline namespace: 1–40 characters of `[a-z0-9_-]`, starting with a letter or digit.
+/// A validated pipeline namespace: 1–32 characters of `[a-z0-9_-]`, starting with a letter or digit.
 #[derive(Debug, Clone, PartialEq, Eq, Hash)]
 pub struct Namespace(String);
 
@@ -24,7 +25,7 @@ impl Namespace {
             })
         };
         if name.is_empty() || name.len() > MAX_NAMESPACE_LEN {
-            return bad("a namespace has 1 to 40 characters");
+            return bad("a namespace has 1 to 32 characters");
         }
         if !name
             .bytes()
@@ -39,16 +40,16 @@ impl Namespace {
     }
 
     /// A namespace no other live process uses: `<tag>-<pid>-<counter>-<time>`, for tests and ad-hoc runs.
-    /// `tag` is shortened and lower-cased to fit.
+    /// `tag` is shortened to 8 characters and lower-cased to fit [`MAX_NAMESPACE_LEN`].
     pub fn unique(tag: &str) -> Self {
         static COUNTER: AtomicU64 = AtomicU64::new(0);
         let n = COUNTER.fetch_add(1, Ordering::Relaxed);
-        let t = crate::clock::monotonic_ns() % 1_000_000_000;
+        let t = (crate::clock::monotonic_ns() / 1_000) % 1_000_000;
         let tag: String = tag
             .chars()
             .map(|c| c.to_ascii_lowercase())
             .filter(|c| c.is_ascii_alphanumeric() || *c == '-')
-            .take(12)
+            .take(8)
             .collect();
         let tag = if tag.is_empty() { "t".to_owned() } else { tag };
         Self(format!("{tag}-{}-{n}-{t}", std::process::id()))
@@ -144,7 +145,7 @@ mod tests {
     #[test]
     fn namespaces_are_validated() {
         assert!(Namespace::new("pipeline-1_a").is_ok());
-        for bad in ["", "Upper", "-lead", "sl/ash", &"x".repeat(41)] {
+        for bad in ["", "Upper", "-lead", "sl/ash", &"x".repeat(33)] {
             let e = Namespace::new(bad).unwrap_err().to_string();
             assert!(e.contains("invalid name"), "{bad:?}: {e}");
         }
@@ -156,6 +157,8 @@ mod tests {
         let b = Namespace::unique("Transport Test");
         assert_ne!(a, b);
         assert!(Namespace::new(a.as_str()).is_ok(), "{a}");
+        let long = Namespace::unique("a-very-long-tag-indeed");
+        assert!(long.as_str().len() <= MAX_NAMESPACE_LEN, "{long}");
     }
 
     #[test]

@@ -12,6 +12,9 @@ use std::path::PathBuf;
 
 /// Payload alignment of every stream: lets receivers view tensors as `&[f32]` (and SIMD loads) in place.
 const PAYLOAD_ALIGNMENT: usize = 64;
+/// Longest `root path + prefix` iceoryx2 can live with: it names event sockets
+/// `<root><prefix><u128 listener id>.event`, and a Unix socket path holds at most 107 bytes.
+const MAX_ROOT_AND_PREFIX: usize = 107 - 39 - ".event".len();
 /// Samples a subscriber may hold at once (the one being processed plus one just received).
 const MAX_BORROWED: usize = 2;
 
@@ -57,6 +60,11 @@ impl Default for PortOptions {
     }
 }
 
+/// 32-bit FNV-1a: a stable, dependency-free hash for the shared-memory prefix.
+fn fnv1a32(bytes: &[u8]) -> u32 {
+    bytes.iter().fold(0x811c_9dc5, |h, &b| (h ^ u32::from(b)).wrapping_mul(0x0100_0193))
+}
+
 /// One process's view of a pipeline namespace: its iceoryx2 node and configuration.
 ///
 /// Ports are `!Send` (iceoryx2's `ipc::Service`), so a `Transport` and its ports stay on one thread.
@@ -97,8 +105,11 @@ impl Transport {
         Ok(tp)
     }
 
-    /// The iceoryx2 configuration of a namespace: prefix `r3dp_<ns>_` and root
-    /// `$R3DP_RUNTIME_DIR/<ns>/` (default `<tmp>/r3dp-iceoryx2/<ns>/`), dead-node cleanup on.
+    /// The iceoryx2 configuration of a namespace: root `$R3DP_RUNTIME_DIR/<ns>/` (default
+    /// `<tmp>/r3dp/<ns>/`) and shared-memory prefix `r3dp<hash of ns>_`, dead-node cleanup on.
+    ///
+    /// The prefix is a hash rather than the name because iceoryx2 names its event sockets
+    /// `<root><prefix><id>.event` and Unix socket paths are short (107 bytes).
     pub fn config_for(namespace: &Namespace) -> Result<Config> {
         let bad = |what: String| Error::Setup {
             namespace: namespace.to_string(),
@@ -106,11 +117,18 @@ impl Transport {
             source: None,
         };
         let mut config = Config::default();
-        let prefix = format!("r3dp_{}_", namespace.as_str());
+        let prefix = format!("r3dp{:08x}_", fnv1a32(namespace.as_str().as_bytes()));
         config.global.prefix = FileName::new(prefix.as_bytes())
             .map_err(|e| bad(format!("prefix {prefix:?} is not a valid file name: {e:?}")))?;
         let root = Self::runtime_root().join(namespace.as_str());
         let root = format!("{}/", root.display());
+        if root.len() + prefix.len() > MAX_ROOT_AND_PREFIX {
+            return Err(bad(format!(
+                "runtime directory {root:?} is too long: iceoryx2's socket paths allow at most {} \
+                 bytes of directory (set R3DP_RUNTIME_DIR to a shorter path)",
+                MAX_ROOT_AND_PREFIX - prefix.len()
+            )));
+        }
         config.global.set_root_path(
             &Path::new(root.as_bytes())
                 .map_err(|e| bad(format!("root path {root:?} is not valid: {e:?}")))?,
@@ -124,7 +142,7 @@ impl Transport {
     fn runtime_root() -> PathBuf {
         std::env::var_os("R3DP_RUNTIME_DIR")
             .map(PathBuf::from)
-            .unwrap_or_else(|| std::env::temp_dir().join("r3dp-iceoryx2"))
+            .unwrap_or_else(|| std::env::temp_dir().join("r3dp"))
     }
 
     /// The namespace.

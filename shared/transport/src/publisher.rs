@@ -17,8 +17,8 @@ pub struct Publisher<H: WireHeader> {
     notifier: Notifier<ipc::Service>,
     max_payload_bytes: usize,
     seq: u64,
-    // Ports keep their service alive, but holding the factories makes the lifetime explicit.
-    _pubsub: publish_subscribe::PortFactory<ipc::Service, [u8], H>,
+    // Ports keep their service alive; the factory also answers `subscriber_count`.
+    pubsub: publish_subscribe::PortFactory<ipc::Service, [u8], H>,
     _event: event::PortFactory<ipc::Service>,
 }
 
@@ -102,7 +102,7 @@ impl<H: WireHeader> Publisher<H> {
             notifier,
             max_payload_bytes,
             seq: 0,
-            _pubsub: pubsub,
+            pubsub,
             _event: event,
         })
     }
@@ -143,6 +143,26 @@ impl<H: WireHeader> Publisher<H> {
         *loan.header_mut() = header;
         loan.payload_mut().copy_from_slice(payload);
         loan.send()
+    }
+
+    /// Subscribers the service has now (connected or about to be).
+    pub fn subscriber_count(&self) -> usize {
+        self.pubsub.dynamic_config().number_of_subscribers()
+    }
+
+    /// Waits until the service has at least `n` subscribers, `timeout` passes, or shutdown is
+    /// requested; returns whether there are `n`. A lossless stream only holds samples back for
+    /// subscribers that exist, so a producer that must not lose its first samples waits here first.
+    pub fn wait_for_subscribers(&self, n: usize, timeout: std::time::Duration) -> Result<bool> {
+        let deadline = std::time::Instant::now() + timeout;
+        while self.subscriber_count() < n {
+            if shutdown::requested() || std::time::Instant::now() >= deadline {
+                return Ok(false);
+            }
+            std::thread::sleep(std::time::Duration::from_millis(1));
+        }
+        self.update_connections()?;
+        Ok(true)
     }
 
     /// Connects subscribers that joined since the last send, and delivers them the history sample.

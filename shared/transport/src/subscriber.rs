@@ -1,7 +1,7 @@
 //! Typed subscriber: in-order queue reads with drop counting, or latest-value reads.
 
 use crate::{Delivery, Error, Result, WaitStrategy, shutdown};
-use iceoryx2::port::listener::Listener;
+use iceoryx2::port::listener::{Listener, ListenerWaitError};
 use iceoryx2::port::subscriber::Subscriber as IoxSubscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
@@ -219,11 +219,11 @@ impl<H: WireHeader> Subscriber<H> {
             }
             let slice = (deadline - now).min(shutdown::POLL_SLICE);
             match self.strategy {
-                WaitStrategy::Event => {
-                    self.listener
-                        .timed_wait(|_| {}, slice)
-                        .map_err(|e| Error::io(&self.service, "wait", e))?;
-                }
+                WaitStrategy::Event => match self.listener.timed_wait(|_| {}, slice) {
+                    // A signal interrupted the wait: loop, and the shutdown check decides.
+                    Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
+                    Err(e) => return Err(Error::io(&self.service, "wait", e)),
+                },
                 WaitStrategy::BusyPoll => {
                     let until = Instant::now() + slice;
                     while !self.has_pending() && Instant::now() < until {

@@ -1,0 +1,282 @@
+//! Transport integration tests: real processes, real iceoryx2 services, one namespace per test.
+
+use r3dp_schemas::{
+    Delivery, FrameHeader, MsgMeta, Namespace, SchemaError, Stream, TensorHeader, WireHeader,
+};
+use iceoryx2::prelude::ZeroCopySend;
+use r3dp_tests::ChildGuard;
+use r3dp_transport::{Error, PortOptions, ReadMode, Transport, pattern, wait_any};
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+const PEER: &str = env!("CARGO_BIN_EXE_r3dp-test-peer");
+
+fn peer(ns: &Namespace, args: &[&str]) -> Command {
+    let mut c = Command::new(PEER);
+    c.arg("--ns").arg(ns.as_str()).args(args);
+    c
+}
+
+fn frame_subscriber(tp: &Transport, delivery: Delivery, mode: ReadMode) -> r3dp_transport::Subscriber<FrameHeader> {
+    tp.subscriber::<FrameHeader>(Stream::Frames, mode, PortOptions::default().delivery(delivery))
+        .expect("subscriber")
+}
+
+#[test]
+fn thousand_two_view_frames_cross_processes_in_order_and_intact() {
+    let ns = Namespace::unique("thousand");
+    let tp = Transport::new(&ns, "receiver").unwrap();
+    let mut sub = frame_subscriber(&tp, Delivery::Lossless { depth: 4 }, ReadMode::Queue);
+    let mut publisher = ChildGuard::spawn(peer(&ns, &["publish-frames", "--count", "1000"]));
+
+    let expected_bytes = 2 * 3 * 168 * 308;
+    let mut reference = vec![0u8; expected_bytes];
+    for want in 0..1000u64 {
+        let s = sub
+            .wait_next(Duration::from_secs(20))
+            .unwrap()
+            .unwrap_or_else(|| panic!("frame {want} did not arrive"));
+        let h = *s.header();
+        assert_eq!(h.frame_id, want, "out of order or lost");
+        assert_eq!((h.num_views, h.height, h.width), (2, 168, 308));
+        assert!(pattern::geometry_matches(&h), "K / T_cw corrupted in frame {want}");
+        assert_eq!(s.payload().len(), expected_bytes);
+        pattern::fill(want, &mut reference);
+        assert_eq!(
+            pattern::checksum(s.payload()),
+            pattern::checksum(&reference),
+            "payload checksum of frame {want}"
+        );
+    }
+    let st = sub.stats();
+    assert_eq!((st.received, st.dropped, st.rejected), (1000, 0, 0));
+    assert!(publisher.wait_for_line("sent 1000", Duration::from_secs(10)).contains("1000"));
+    let status = publisher.wait_timeout(Duration::from_secs(5)).expect("publisher exits");
+    assert!(status.success());
+}
+
+#[test]
+fn fast_consumer_of_slow_producer_always_reads_the_newest_sample() {
+    let ns = Namespace::unique("latest");
+    let tp = Transport::new(&ns, "both").unwrap();
+    let bytes = pattern::frame_header(0, 1, 4, 4, 0).payload_bytes().unwrap();
+    let opts = PortOptions::new(bytes).delivery(Delivery::Latest);
+    let mut publisher = tp.publisher::<FrameHeader>(Stream::Frames, opts).unwrap();
+    let mut sub = tp.subscriber::<FrameHeader>(Stream::Frames, ReadMode::Latest, opts).unwrap();
+    let mut send = |id: u64| {
+        let mut loan = publisher.loan(bytes).unwrap();
+        *loan.header_mut() = pattern::frame_header(id, 1, 4, 4, 0);
+        pattern::fill(id, loan.payload_mut());
+        loan.send().unwrap();
+    };
+    let mut next_id = 0;
+    for burst in [1u64, 5, 1, 3] {
+        for _ in 0..burst {
+            send(next_id);
+            next_id += 1;
+        }
+        // The consumer polls many times per producer step: the first read is the newest, the rest empty.
+        let got = sub.try_next().unwrap().expect("a sample");
+        assert_eq!(got.header().frame_id, next_id - 1);
+        drop(got);
+        for _ in 0..10 {
+            assert!(sub.try_next().unwrap().is_none(), "read a sample twice");
+        }
+    }
+    let st = sub.stats();
+    assert_eq!(st.received, 4);
+    assert_eq!(st.superseded, (1 + 5 + 1 + 3) - 4);
+    assert_eq!(st.dropped, 0);
+}
+
+#[test]
+fn late_joining_subscriber_gets_the_latest_sample_without_waiting_for_the_next_send() {
+    let ns = Namespace::unique("latejoin");
+    let mut publisher = ChildGuard::spawn(peer(
+        &ns,
+        &[
+            "publish-frames", "--count", "3", "--delivery", "latest", "--wait-subscribers", "0",
+            "--views", "1", "--height", "8", "--width", "8", "--linger-ms", "20000",
+        ],
+    ));
+    publisher.wait_for_line("sent 3", Duration::from_secs(20));
+    // The publisher now sends nothing more; it only keeps its connections fresh.
+    let tp = Transport::new(&ns, "late").unwrap();
+    let mut sub = frame_subscriber(&tp, Delivery::Latest, ReadMode::Latest);
+    let t0 = Instant::now();
+    let s = sub.wait_next(Duration::from_secs(5)).unwrap().expect("history sample");
+    assert_eq!(s.header().frame_id, 2, "not the latest sample");
+    assert!(t0.elapsed() < Duration::from_secs(2), "took {:?}", t0.elapsed());
+}
+
+#[test]
+fn sigkilled_publisher_is_replaced_and_the_subscriber_continues_without_manual_cleanup() {
+    let ns = Namespace::unique("crash");
+    let tp = Transport::new(&ns, "survivor").unwrap();
+    let mut sub = frame_subscriber(&tp, Delivery::Queue { depth: 4 }, ReadMode::Queue);
+    let args = |start: &'static str| {
+        peer(
+            &ns,
+            &[
+                "publish-frames", "--count", "0", "--start-id", start, "--delivery", "queue",
+                "--period-us", "5000", "--views", "1", "--height", "16", "--width", "16",
+            ],
+        )
+    };
+    let mut first = ChildGuard::spawn(args("0"));
+    for _ in 0..20 {
+        let s = sub.wait_next(Duration::from_secs(20)).unwrap().expect("frame from first publisher");
+        assert!(s.header().frame_id < 1_000_000);
+    }
+    first.kill(); // SIGKILL: no chance to clean up its shared memory
+    let mut second = ChildGuard::spawn(args("1000000"));
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let mut from_second = 0;
+    while from_second < 20 {
+        assert!(Instant::now() < deadline, "replacement publisher never reached the subscriber");
+        if let Some(s) = sub.wait_next(Duration::from_millis(200)).unwrap()
+            && s.header().frame_id >= 1_000_000
+        {
+            assert!(pattern::geometry_matches(s.header()));
+            from_second += 1;
+        }
+    }
+    assert!(sub.stats().publisher_changes >= 1);
+    second.kill();
+}
+
+#[test]
+fn opening_a_stream_with_another_header_type_fails_naming_both() {
+    let ns = Namespace::unique("mismatch");
+    let tp = Transport::new(&ns, "owner").unwrap();
+    let _publisher = tp.publisher::<FrameHeader>(Stream::Frames, PortOptions::new(64)).unwrap();
+    let out = peer(&ns, &["open", "--header", "tensor"]).output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "stderr: {stderr}");
+    assert!(stderr.contains("r3dp.FrameHeader.v1"), "{stderr}");
+    assert!(stderr.contains("r3dp.TensorHeader.v1"), "{stderr}");
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    // The right header opens fine.
+    let ok = peer(&ns, &["open", "--header", "frame"]).output().unwrap();
+    assert!(ok.status.success(), "{}", String::from_utf8_lossy(&ok.stderr));
+}
+
+/// The frame header as a future schema version would name it: same layout, other version.
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
+#[repr(C)]
+#[type_name("r3dp.FrameHeader.v2")]
+struct FrameHeaderV2 {
+    meta: MsgMeta,
+}
+
+impl WireHeader for FrameHeaderV2 {
+    const NAME: &'static str = "FrameHeaderV2";
+    fn meta(&self) -> &MsgMeta {
+        &self.meta
+    }
+    fn meta_mut(&mut self) -> &mut MsgMeta {
+        &mut self.meta
+    }
+    fn payload_bytes(&self) -> Result<usize, SchemaError> {
+        Ok(0)
+    }
+}
+
+#[test]
+fn opening_a_stream_of_another_schema_version_fails_naming_both() {
+    let ns = Namespace::unique("version");
+    let tp = Transport::new(&ns, "owner").unwrap();
+    let _v1 = tp.publisher::<FrameHeader>(Stream::Frames, PortOptions::new(64)).unwrap();
+    let err = match tp.subscriber::<FrameHeaderV2>(Stream::Frames, ReadMode::Queue, PortOptions::default()) {
+        Err(e) => e,
+        Ok(_) => panic!("v2 subscriber opened a v1 stream"),
+    };
+    assert!(matches!(err, Error::HeaderMismatch { .. }), "{err:?}");
+    let msg = err.to_string();
+    assert!(msg.contains("r3dp.FrameHeader.v1") && msg.contains("r3dp.FrameHeader.v2"), "{msg}");
+}
+
+#[test]
+fn payload_shorter_than_its_header_claims_is_rejected_and_the_stream_goes_on() {
+    let ns = Namespace::unique("short");
+    let tp = Transport::new(&ns, "both").unwrap();
+    let good = pattern::frame_header(0, 2, 16, 16, 0);
+    let bytes = good.payload_bytes().unwrap();
+    let opts = PortOptions::new(bytes).delivery(Delivery::Queue { depth: 4 });
+    let mut publisher = tp.publisher::<FrameHeader>(Stream::Frames, opts).unwrap();
+    let mut sub = tp.subscriber::<FrameHeader>(Stream::Frames, ReadMode::Queue, opts).unwrap();
+
+    publisher.send_copy(good, &vec![1u8; bytes - 1]).unwrap(); // one byte short
+    let good1 = pattern::frame_header(1, 2, 16, 16, 0);
+    publisher.send_copy(good1, &vec![1u8; bytes]).unwrap();
+
+    match sub.try_next() {
+        Err(Error::BadSample { seq: 0, source: SchemaError::PayloadSize { expected, actual, .. }, .. }) => {
+            assert_eq!((expected, actual), (bytes, bytes - 1));
+        }
+        other => panic!("expected a rejected sample, got {:?}", other.map(|o| o.map(|s| s.seq()))),
+    }
+    let s = sub.try_next().unwrap().expect("the good sample after the bad one");
+    assert_eq!(s.header().frame_id, 1);
+    assert_eq!(sub.stats().rejected, 1);
+}
+
+#[test]
+fn queue_reader_counts_overwritten_samples_as_drops() {
+    let ns = Namespace::unique("drops");
+    let tp = Transport::new(&ns, "both").unwrap();
+    let bytes = pattern::frame_header(0, 1, 2, 2, 0).payload_bytes().unwrap();
+    let opts = PortOptions::new(bytes).delivery(Delivery::Queue { depth: 4 });
+    let mut publisher = tp.publisher::<FrameHeader>(Stream::Frames, opts).unwrap();
+    let mut sub = tp.subscriber::<FrameHeader>(Stream::Frames, ReadMode::Queue, opts).unwrap();
+    let payload = vec![0u8; bytes];
+    publisher.send_copy(pattern::frame_header(0, 1, 2, 2, 0), &payload).unwrap();
+    assert_eq!(sub.try_next().unwrap().unwrap().header().frame_id, 0);
+    for id in 1..=10 {
+        publisher.send_copy(pattern::frame_header(id, 1, 2, 2, 0), &payload).unwrap();
+    }
+    let mut ids = vec![];
+    while let Some(s) = sub.try_next().unwrap() {
+        ids.push(s.header().frame_id);
+    }
+    assert_eq!(ids, vec![7, 8, 9, 10], "a queue keeps the newest `depth` samples in order");
+    let st = sub.stats();
+    assert_eq!(st.dropped, 6);
+    assert_eq!(st.received + st.dropped, 11, "sent = received + dropped");
+}
+
+#[test]
+fn wait_any_wakes_on_whichever_subscriber_gets_a_sample() {
+    let ns = Namespace::unique("waitany");
+    let tp = Transport::new(&ns, "both").unwrap();
+    let mut frames = tp.publisher::<FrameHeader>(Stream::Frames, PortOptions::new(64)).unwrap();
+    let mut s3df_pub = tp.publisher::<TensorHeader>(Stream::S3df, PortOptions::new(64)).unwrap();
+    let fsub = frame_subscriber(&tp, Stream::Frames.realtime_delivery(), ReadMode::Queue);
+    let tsub = tp
+        .subscriber::<TensorHeader>(Stream::S3df, ReadMode::Latest, PortOptions::default())
+        .unwrap();
+    let t0 = Instant::now();
+    assert!(!wait_any(&[&fsub, &tsub], Duration::from_millis(100)).unwrap());
+    assert!(t0.elapsed() >= Duration::from_millis(100));
+
+    let mut h = TensorHeader { kind: 1, dtype: 1, ..Default::default() };
+    h.set_shape(&[16]);
+    s3df_pub.send_copy(h, &[0u8; 64]).unwrap();
+    assert!(wait_any(&[&fsub, &tsub], Duration::from_secs(5)).unwrap());
+    assert!(tsub.has_pending() && !fsub.has_pending());
+    let _ = &mut frames;
+}
+
+#[test]
+fn sigterm_stops_a_blocked_subscriber_within_one_second() {
+    let ns = Namespace::unique("sigterm");
+    let mut child = ChildGuard::spawn(peer(&ns, &["subscribe-forever"]));
+    child.wait_for_line("ready", Duration::from_secs(20));
+    std::thread::sleep(Duration::from_millis(200)); // let it block in its wait
+    let t0 = Instant::now();
+    child.signal(libc::SIGTERM);
+    let status = child.wait_timeout(Duration::from_secs(1)).expect("still running 1 s after SIGTERM");
+    assert!(t0.elapsed() < Duration::from_secs(1));
+    assert!(status.success(), "{status:?}");
+    assert!(child.rest_of_stdout().contains("clean exit"));
+}
