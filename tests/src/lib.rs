@@ -4,7 +4,8 @@ use std::io::{BufRead, BufReader};
 use std::process::{Child, ChildStdout, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
-/// A child process killed (SIGKILL) and reaped when dropped, so a failing test leaves no orphan.
+/// A child process stopped and reaped when dropped, so a failing test leaves no orphan: SIGTERM first
+/// (so it can release its shared memory), SIGKILL after 2 s.
 pub struct ChildGuard {
     child: Child,
     stdout: Option<BufReader<ChildStdout>>,
@@ -83,6 +84,12 @@ impl ChildGuard {
 
 impl Drop for ChildGuard {
     fn drop(&mut self) {
-        self.kill();
+        if let Ok(None) = self.child.try_wait() {
+            // SAFETY: kill(2) on our own, not yet reaped, child.
+            unsafe { libc::kill(self.child.id() as i32, libc::SIGTERM) };
+            if self.wait_timeout(Duration::from_secs(2)).is_none() {
+                self.kill();
+            }
+        }
     }
 }

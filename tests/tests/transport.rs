@@ -142,7 +142,8 @@ fn sigkilled_publisher_is_replaced_and_the_subscriber_continues_without_manual_c
         }
     }
     assert!(sub.stats().publisher_changes >= 1);
-    second.kill();
+    second.signal(libc::SIGTERM);
+    assert!(second.wait_timeout(Duration::from_secs(2)).expect("exits on SIGTERM").success());
 }
 
 #[test]

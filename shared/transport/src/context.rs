@@ -8,6 +8,7 @@ use iceoryx2::service::builder::publish_subscribe::{
 };
 use iceoryx2::service::port_factory::{event, publish_subscribe};
 use r3dp_schemas::WireHeader;
+use std::mem::ManuallyDrop;
 use std::path::PathBuf;
 
 /// Payload alignment of every stream: lets receivers view tensors as `&[f32]` (and SIMD loads) in place.
@@ -71,7 +72,21 @@ fn fnv1a32(bytes: &[u8]) -> u32 {
 pub struct Transport {
     namespace: Namespace,
     config: Config,
-    node: Node<ipc::Service>,
+    // Dropped by hand in `Drop`, before the empty runtime directories are removed.
+    node: ManuallyDrop<Node<ipc::Service>>,
+    root: PathBuf,
+}
+
+impl Drop for Transport {
+    fn drop(&mut self) {
+        // SAFETY: `node` is not used after this; `drop` runs once.
+        unsafe { ManuallyDrop::drop(&mut self.node) };
+        // Leave no empty per-namespace directories behind; `remove_dir` refuses non-empty ones, so
+        // another live process in the namespace keeps its files.
+        for sub in ["nodes", "services", ""] {
+            let _ = std::fs::remove_dir(self.root.join(sub));
+        }
+    }
 }
 
 impl Transport {
@@ -93,10 +108,12 @@ impl Transport {
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<ipc::Service>()
             .map_err(|e| setup("cannot create iceoryx2 node".into(), Some(Box::new(e))))?;
+        let root = Self::runtime_root().join(namespace.as_str());
         let tp = Self {
             namespace: namespace.clone(),
             config,
-            node,
+            node: ManuallyDrop::new(node),
+            root,
         };
         let cleaned = tp.cleanup_dead_nodes();
         if cleaned > 0 {
