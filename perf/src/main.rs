@@ -1,1 +1,42 @@
-fn main(){}
+//! R3DP perf harness.
+//!
+//! `r3dp-perf transport`: one-way latency between two processes for several payload sizes, iceoryx2
+//! zero-copy (event wake-up, busy-poll, and event wake-up plus reading the whole payload) against the
+//! same bytes through a Unix domain socket. The producer fills the payload first (not timed), stamps
+//! CLOCK_MONOTONIC right before handing it over, and pauses between samples so each one is an isolated
+//! one-way latency, not a throughput figure. The consumer timestamps once the sample is usable: for
+//! iceoryx2 when `receive` returns it (the bytes are already in its address space), for the socket when
+//! `read_exact` has copied the last byte. Results come from HDR histograms.
+
+mod transport;
+
+use anyhow::Result;
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(about = "R3DP perf harness: latency from HDR histograms")]
+struct Args {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// iceoryx2 zero-copy vs Unix domain socket, one-way latency across two processes.
+    Transport(transport::Args),
+    /// Internal: the receiving process of `transport`.
+    #[command(hide = true)]
+    TransportRx(transport::RxArgs),
+}
+
+fn main() {
+    r3dp_telemetry::init("r3dp-perf", r3dp_telemetry::LogFormat::from_env());
+    let result: Result<()> = match Args::parse().cmd {
+        Cmd::Transport(a) => transport::run(a),
+        Cmd::TransportRx(a) => transport::rx(a),
+    };
+    if let Err(e) = result {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}

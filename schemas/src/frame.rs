@@ -200,7 +200,12 @@ mod tests {
         assert!(e.contains("FrameHeader.num_views = 5"), "{e}");
         let mut h = two_view_header();
         h.pixel_format = 9;
-        assert!(h.validate().unwrap_err().to_string().contains("pixel_format"));
+        assert!(
+            h.validate()
+                .unwrap_err()
+                .to_string()
+                .contains("pixel_format")
+        );
     }
 
     #[test]
@@ -211,7 +216,9 @@ mod tests {
         h.meta.payload_bytes = need as u64;
         assert!(h.validate_with_payload(need).is_ok());
         let e = h.validate_with_payload(need - 1).unwrap_err();
-        assert!(matches!(e, SchemaError::PayloadSize { expected, actual, .. } if expected == need && actual == need - 1));
+        assert!(
+            matches!(e, SchemaError::PayloadSize { expected, actual, .. } if expected == need && actual == need - 1)
+        );
     }
 
     #[test]

@@ -38,7 +38,9 @@ mod tensor;
 pub use action::ActionChunkHeader;
 pub use frame::{FrameHeader, MAX_VIEWS, PixelFormat};
 pub use streams::{Delivery, MAX_NAMESPACE_LEN, Namespace, Stream};
-pub use tensor::{DType, MAX_RANK, MAX_STAGES, MAX_TAPS, NO_FRAME, Stage, TensorHeader, TensorKind};
+pub use tensor::{
+    DType, MAX_RANK, MAX_STAGES, MAX_TAPS, NO_FRAME, Stage, TensorHeader, TensorKind,
+};
 
 use iceoryx2::prelude::ZeroCopySend;
 

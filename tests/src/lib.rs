@@ -34,7 +34,10 @@ impl ChildGuard {
         let out = self.stdout.as_mut().expect("stdout piped");
         let mut line = String::new();
         loop {
-            assert!(Instant::now() < deadline, "no line containing {needle:?} within {timeout:?}");
+            assert!(
+                Instant::now() < deadline,
+                "no line containing {needle:?} within {timeout:?}"
+            );
             line.clear();
             let n = out.read_line(&mut line).expect("reading child stdout");
             assert!(n > 0, "child exited before printing {needle:?}");

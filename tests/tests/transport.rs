@@ -1,9 +1,9 @@
 //! Transport integration tests: real processes, real iceoryx2 services, one namespace per test.
 
+use iceoryx2::prelude::ZeroCopySend;
 use r3dp_schemas::{
     Delivery, FrameHeader, MsgMeta, Namespace, SchemaError, Stream, TensorHeader, WireHeader,
 };
-use iceoryx2::prelude::ZeroCopySend;
 use r3dp_tests::ChildGuard;
 use r3dp_transport::{Error, PortOptions, ReadMode, Transport, pattern, wait_any};
 use std::process::Command;
@@ -17,9 +17,17 @@ fn peer(ns: &Namespace, args: &[&str]) -> Command {
     c
 }
 
-fn frame_subscriber(tp: &Transport, delivery: Delivery, mode: ReadMode) -> r3dp_transport::Subscriber<FrameHeader> {
-    tp.subscriber::<FrameHeader>(Stream::Frames, mode, PortOptions::default().delivery(delivery))
-        .expect("subscriber")
+fn frame_subscriber(
+    tp: &Transport,
+    delivery: Delivery,
+    mode: ReadMode,
+) -> r3dp_transport::Subscriber<FrameHeader> {
+    tp.subscriber::<FrameHeader>(
+        Stream::Frames,
+        mode,
+        PortOptions::default().delivery(delivery),
+    )
+    .expect("subscriber")
 }
 
 #[test]
@@ -39,7 +47,10 @@ fn thousand_two_view_frames_cross_processes_in_order_and_intact() {
         let h = *s.header();
         assert_eq!(h.frame_id, want, "out of order or lost");
         assert_eq!((h.num_views, h.height, h.width), (2, 168, 308));
-        assert!(pattern::geometry_matches(&h), "K / T_cw corrupted in frame {want}");
+        assert!(
+            pattern::geometry_matches(&h),
+            "K / T_cw corrupted in frame {want}"
+        );
         assert_eq!(s.payload().len(), expected_bytes);
         pattern::fill(want, &mut reference);
         assert_eq!(
@@ -50,8 +61,14 @@ fn thousand_two_view_frames_cross_processes_in_order_and_intact() {
     }
     let st = sub.stats();
     assert_eq!((st.received, st.dropped, st.rejected), (1000, 0, 0));
-    assert!(publisher.wait_for_line("sent 1000", Duration::from_secs(10)).contains("1000"));
-    let status = publisher.wait_timeout(Duration::from_secs(5)).expect("publisher exits");
+    assert!(
+        publisher
+            .wait_for_line("sent 1000", Duration::from_secs(10))
+            .contains("1000")
+    );
+    let status = publisher
+        .wait_timeout(Duration::from_secs(5))
+        .expect("publisher exits");
     assert!(status.success());
 }
 
@@ -59,10 +76,14 @@ fn thousand_two_view_frames_cross_processes_in_order_and_intact() {
 fn fast_consumer_of_slow_producer_always_reads_the_newest_sample() {
     let ns = Namespace::unique("latest");
     let tp = Transport::new(&ns, "both").unwrap();
-    let bytes = pattern::frame_header(0, 1, 4, 4, 0).payload_bytes().unwrap();
+    let bytes = pattern::frame_header(0, 1, 4, 4, 0)
+        .payload_bytes()
+        .unwrap();
     let opts = PortOptions::new(bytes).delivery(Delivery::Latest);
     let mut publisher = tp.publisher::<FrameHeader>(Stream::Frames, opts).unwrap();
-    let mut sub = tp.subscriber::<FrameHeader>(Stream::Frames, ReadMode::Latest, opts).unwrap();
+    let mut sub = tp
+        .subscriber::<FrameHeader>(Stream::Frames, ReadMode::Latest, opts)
+        .unwrap();
     let mut send = |id: u64| {
         let mut loan = publisher.loan(bytes).unwrap();
         *loan.header_mut() = pattern::frame_header(id, 1, 4, 4, 0);
@@ -95,8 +116,21 @@ fn late_joining_subscriber_gets_the_latest_sample_without_waiting_for_the_next_s
     let mut publisher = ChildGuard::spawn(peer(
         &ns,
         &[
-            "publish-frames", "--count", "3", "--delivery", "latest", "--wait-subscribers", "0",
-            "--views", "1", "--height", "8", "--width", "8", "--linger-ms", "20000",
+            "publish-frames",
+            "--count",
+            "3",
+            "--delivery",
+            "latest",
+            "--wait-subscribers",
+            "0",
+            "--views",
+            "1",
+            "--height",
+            "8",
+            "--width",
+            "8",
+            "--linger-ms",
+            "20000",
         ],
     ));
     publisher.wait_for_line("sent 3", Duration::from_secs(20));
@@ -104,9 +138,16 @@ fn late_joining_subscriber_gets_the_latest_sample_without_waiting_for_the_next_s
     let tp = Transport::new(&ns, "late").unwrap();
     let mut sub = frame_subscriber(&tp, Delivery::Latest, ReadMode::Latest);
     let t0 = Instant::now();
-    let s = sub.wait_next(Duration::from_secs(5)).unwrap().expect("history sample");
+    let s = sub
+        .wait_next(Duration::from_secs(5))
+        .unwrap()
+        .expect("history sample");
     assert_eq!(s.header().frame_id, 2, "not the latest sample");
-    assert!(t0.elapsed() < Duration::from_secs(2), "took {:?}", t0.elapsed());
+    assert!(
+        t0.elapsed() < Duration::from_secs(2),
+        "took {:?}",
+        t0.elapsed()
+    );
 }
 
 #[test]
@@ -118,14 +159,30 @@ fn sigkilled_publisher_is_replaced_and_the_subscriber_continues_without_manual_c
         peer(
             &ns,
             &[
-                "publish-frames", "--count", "0", "--start-id", start, "--delivery", "queue",
-                "--period-us", "5000", "--views", "1", "--height", "16", "--width", "16",
+                "publish-frames",
+                "--count",
+                "0",
+                "--start-id",
+                start,
+                "--delivery",
+                "queue",
+                "--period-us",
+                "5000",
+                "--views",
+                "1",
+                "--height",
+                "16",
+                "--width",
+                "16",
             ],
         )
     };
     let mut first = ChildGuard::spawn(args("0"));
     for _ in 0..20 {
-        let s = sub.wait_next(Duration::from_secs(20)).unwrap().expect("frame from first publisher");
+        let s = sub
+            .wait_next(Duration::from_secs(20))
+            .unwrap()
+            .expect("frame from first publisher");
         assert!(s.header().frame_id < 1_000_000);
     }
     first.kill(); // SIGKILL: no chance to clean up its shared memory
@@ -133,7 +190,10 @@ fn sigkilled_publisher_is_replaced_and_the_subscriber_continues_without_manual_c
     let deadline = Instant::now() + Duration::from_secs(30);
     let mut from_second = 0;
     while from_second < 20 {
-        assert!(Instant::now() < deadline, "replacement publisher never reached the subscriber");
+        assert!(
+            Instant::now() < deadline,
+            "replacement publisher never reached the subscriber"
+        );
         if let Some(s) = sub.wait_next(Duration::from_millis(200)).unwrap()
             && s.header().frame_id >= 1_000_000
         {
@@ -143,14 +203,21 @@ fn sigkilled_publisher_is_replaced_and_the_subscriber_continues_without_manual_c
     }
     assert!(sub.stats().publisher_changes >= 1);
     second.signal(libc::SIGTERM);
-    assert!(second.wait_timeout(Duration::from_secs(2)).expect("exits on SIGTERM").success());
+    assert!(
+        second
+            .wait_timeout(Duration::from_secs(2))
+            .expect("exits on SIGTERM")
+            .success()
+    );
 }
 
 #[test]
 fn opening_a_stream_with_another_header_type_fails_naming_both() {
     let ns = Namespace::unique("mismatch");
     let tp = Transport::new(&ns, "owner").unwrap();
-    let _publisher = tp.publisher::<FrameHeader>(Stream::Frames, PortOptions::new(64)).unwrap();
+    let _publisher = tp
+        .publisher::<FrameHeader>(Stream::Frames, PortOptions::new(64))
+        .unwrap();
     let out = peer(&ns, &["open", "--header", "tensor"]).output().unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(2), "stderr: {stderr}");
@@ -159,7 +226,11 @@ fn opening_a_stream_with_another_header_type_fails_naming_both() {
     assert!(!stderr.contains("panicked"), "{stderr}");
     // The right header opens fine.
     let ok = peer(&ns, &["open", "--header", "frame"]).output().unwrap();
-    assert!(ok.status.success(), "{}", String::from_utf8_lossy(&ok.stderr));
+    assert!(
+        ok.status.success(),
+        "{}",
+        String::from_utf8_lossy(&ok.stderr)
+    );
 }
 
 /// The frame header as a future schema version would name it: same layout, other version.
@@ -187,14 +258,23 @@ impl WireHeader for FrameHeaderV2 {
 fn opening_a_stream_of_another_schema_version_fails_naming_both() {
     let ns = Namespace::unique("version");
     let tp = Transport::new(&ns, "owner").unwrap();
-    let _v1 = tp.publisher::<FrameHeader>(Stream::Frames, PortOptions::new(64)).unwrap();
-    let err = match tp.subscriber::<FrameHeaderV2>(Stream::Frames, ReadMode::Queue, PortOptions::default()) {
+    let _v1 = tp
+        .publisher::<FrameHeader>(Stream::Frames, PortOptions::new(64))
+        .unwrap();
+    let err = match tp.subscriber::<FrameHeaderV2>(
+        Stream::Frames,
+        ReadMode::Queue,
+        PortOptions::default(),
+    ) {
         Err(e) => e,
         Ok(_) => panic!("v2 subscriber opened a v1 stream"),
     };
     assert!(matches!(err, Error::HeaderMismatch { .. }), "{err:?}");
     let msg = err.to_string();
-    assert!(msg.contains("r3dp.FrameHeader.v1") && msg.contains("r3dp.FrameHeader.v2"), "{msg}");
+    assert!(
+        msg.contains("r3dp.FrameHeader.v1") && msg.contains("r3dp.FrameHeader.v2"),
+        "{msg}"
+    );
 }
 
 #[test]
@@ -205,19 +285,33 @@ fn payload_shorter_than_its_header_claims_is_rejected_and_the_stream_goes_on() {
     let bytes = good.payload_bytes().unwrap();
     let opts = PortOptions::new(bytes).delivery(Delivery::Queue { depth: 4 });
     let mut publisher = tp.publisher::<FrameHeader>(Stream::Frames, opts).unwrap();
-    let mut sub = tp.subscriber::<FrameHeader>(Stream::Frames, ReadMode::Queue, opts).unwrap();
+    let mut sub = tp
+        .subscriber::<FrameHeader>(Stream::Frames, ReadMode::Queue, opts)
+        .unwrap();
 
     publisher.send_copy(good, &vec![1u8; bytes - 1]).unwrap(); // one byte short
     let good1 = pattern::frame_header(1, 2, 16, 16, 0);
     publisher.send_copy(good1, &vec![1u8; bytes]).unwrap();
 
     match sub.try_next() {
-        Err(Error::BadSample { seq: 0, source: SchemaError::PayloadSize { expected, actual, .. }, .. }) => {
+        Err(Error::BadSample {
+            seq: 0,
+            source: SchemaError::PayloadSize {
+                expected, actual, ..
+            },
+            ..
+        }) => {
             assert_eq!((expected, actual), (bytes, bytes - 1));
         }
-        other => panic!("expected a rejected sample, got {:?}", other.map(|o| o.map(|s| s.seq()))),
+        other => panic!(
+            "expected a rejected sample, got {:?}",
+            other.map(|o| o.map(|s| s.seq()))
+        ),
     }
-    let s = sub.try_next().unwrap().expect("the good sample after the bad one");
+    let s = sub
+        .try_next()
+        .unwrap()
+        .expect("the good sample after the bad one");
     assert_eq!(s.header().frame_id, 1);
     assert_eq!(sub.stats().rejected, 1);
 }
@@ -226,21 +320,33 @@ fn payload_shorter_than_its_header_claims_is_rejected_and_the_stream_goes_on() {
 fn queue_reader_counts_overwritten_samples_as_drops() {
     let ns = Namespace::unique("drops");
     let tp = Transport::new(&ns, "both").unwrap();
-    let bytes = pattern::frame_header(0, 1, 2, 2, 0).payload_bytes().unwrap();
+    let bytes = pattern::frame_header(0, 1, 2, 2, 0)
+        .payload_bytes()
+        .unwrap();
     let opts = PortOptions::new(bytes).delivery(Delivery::Queue { depth: 4 });
     let mut publisher = tp.publisher::<FrameHeader>(Stream::Frames, opts).unwrap();
-    let mut sub = tp.subscriber::<FrameHeader>(Stream::Frames, ReadMode::Queue, opts).unwrap();
+    let mut sub = tp
+        .subscriber::<FrameHeader>(Stream::Frames, ReadMode::Queue, opts)
+        .unwrap();
     let payload = vec![0u8; bytes];
-    publisher.send_copy(pattern::frame_header(0, 1, 2, 2, 0), &payload).unwrap();
+    publisher
+        .send_copy(pattern::frame_header(0, 1, 2, 2, 0), &payload)
+        .unwrap();
     assert_eq!(sub.try_next().unwrap().unwrap().header().frame_id, 0);
     for id in 1..=10 {
-        publisher.send_copy(pattern::frame_header(id, 1, 2, 2, 0), &payload).unwrap();
+        publisher
+            .send_copy(pattern::frame_header(id, 1, 2, 2, 0), &payload)
+            .unwrap();
     }
     let mut ids = vec![];
     while let Some(s) = sub.try_next().unwrap() {
         ids.push(s.header().frame_id);
     }
-    assert_eq!(ids, vec![7, 8, 9, 10], "a queue keeps the newest `depth` samples in order");
+    assert_eq!(
+        ids,
+        vec![7, 8, 9, 10],
+        "a queue keeps the newest `depth` samples in order"
+    );
     let st = sub.stats();
     assert_eq!(st.dropped, 6);
     assert_eq!(st.received + st.dropped, 11, "sent = received + dropped");
@@ -250,8 +356,12 @@ fn queue_reader_counts_overwritten_samples_as_drops() {
 fn wait_any_wakes_on_whichever_subscriber_gets_a_sample() {
     let ns = Namespace::unique("waitany");
     let tp = Transport::new(&ns, "both").unwrap();
-    let mut frames = tp.publisher::<FrameHeader>(Stream::Frames, PortOptions::new(64)).unwrap();
-    let mut s3df_pub = tp.publisher::<TensorHeader>(Stream::S3df, PortOptions::new(64)).unwrap();
+    let mut frames = tp
+        .publisher::<FrameHeader>(Stream::Frames, PortOptions::new(64))
+        .unwrap();
+    let mut s3df_pub = tp
+        .publisher::<TensorHeader>(Stream::S3df, PortOptions::new(64))
+        .unwrap();
     let fsub = frame_subscriber(&tp, Stream::Frames.realtime_delivery(), ReadMode::Queue);
     let tsub = tp
         .subscriber::<TensorHeader>(Stream::S3df, ReadMode::Latest, PortOptions::default())
@@ -260,7 +370,11 @@ fn wait_any_wakes_on_whichever_subscriber_gets_a_sample() {
     assert!(!wait_any(&[&fsub, &tsub], Duration::from_millis(100)).unwrap());
     assert!(t0.elapsed() >= Duration::from_millis(100));
 
-    let mut h = TensorHeader { kind: 1, dtype: 1, ..Default::default() };
+    let mut h = TensorHeader {
+        kind: 1,
+        dtype: 1,
+        ..Default::default()
+    };
     h.set_shape(&[16]);
     s3df_pub.send_copy(h, &[0u8; 64]).unwrap();
     assert!(wait_any(&[&fsub, &tsub], Duration::from_secs(5)).unwrap());
@@ -276,7 +390,9 @@ fn sigterm_stops_a_blocked_subscriber_within_one_second() {
     std::thread::sleep(Duration::from_millis(200)); // let it block in its wait
     let t0 = Instant::now();
     child.signal(libc::SIGTERM);
-    let status = child.wait_timeout(Duration::from_secs(1)).expect("still running 1 s after SIGTERM");
+    let status = child
+        .wait_timeout(Duration::from_secs(1))
+        .expect("still running 1 s after SIGTERM");
     assert!(t0.elapsed() < Duration::from_secs(1));
     assert!(status.success(), "{status:?}");
     assert!(child.rest_of_stdout().contains("clean exit"));

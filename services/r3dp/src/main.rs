@@ -1,1 +1,58 @@
-fn main(){}
+//! `r3dp`: the user's entry point to the R3DP runtime.
+//!
+//! Exit codes: 0 ok, 1 runtime failure, 2 usage or configuration error.
+
+mod demo;
+
+use clap::{Parser, Subcommand};
+use std::path::PathBuf;
+
+#[derive(Parser)]
+#[command(
+    name = "r3dp",
+    version,
+    about = "R3DP real-time 3D-aware policy runtime"
+)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Launch a pipeline. Without CONFIG: the embedded default, which — until the pipeline services
+    /// exist — is the transport demo: a synthetic two-view camera process streams frames through
+    /// iceoryx2 shared memory to this process, which checks every frame and prints the latency table.
+    Up {
+        /// Pipeline config (TOML). Not supported yet: the supervisor is a later milestone.
+        config: Option<PathBuf>,
+        #[command(flatten)]
+        demo: demo::DemoArgs,
+    },
+    /// Internal: the synthetic camera process of the demo.
+    #[command(hide = true)]
+    DemoCamera(demo::CameraArgs),
+}
+
+fn main() {
+    r3dp_telemetry::init("r3dp", r3dp_telemetry::LogFormat::from_env());
+    let result = match Cli::parse().cmd {
+        Cmd::Up {
+            config: Some(path), ..
+        } => {
+            eprintln!(
+                "error: pipeline configs are not supported yet ({}): the supervisor and the five \
+                 pipeline services are later milestones. Run `r3dp up` without a config for the \
+                 embedded transport demo.",
+                path.display()
+            );
+            std::process::exit(2);
+        }
+        Cmd::Up { config: None, demo } => demo::run(demo),
+        Cmd::DemoCamera(a) => demo::camera(a),
+    };
+    if let Err(e) = result {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}

@@ -86,7 +86,10 @@ impl Histograms {
     /// Adds every stage of `other` into this set (stages with the same name are summed).
     pub fn merge(&mut self, other: &Histograms) -> Result<(), Error> {
         for (name, h) in &other.stages {
-            let mine = self.stages.entry(name.clone()).or_insert_with(new_histogram);
+            let mine = self
+                .stages
+                .entry(name.clone())
+                .or_insert_with(new_histogram);
             mine.add(h).map_err(|e| Error::Merge {
                 stage: name.clone(),
                 why: format!("{e:?}"),
@@ -194,7 +197,9 @@ mod tests {
             all.record_ns("y", v + 1);
         }
         let mut merged = Histograms::from_json(&a.to_json()).unwrap();
-        merged.merge(&Histograms::from_json(&b.to_json()).unwrap()).unwrap();
+        merged
+            .merge(&Histograms::from_json(&b.to_json()).unwrap())
+            .unwrap();
         assert_eq!(merged.summaries(), all.summaries());
     }
 
@@ -202,10 +207,7 @@ mod tests {
     fn out_of_range_values_saturate_instead_of_failing() {
         let mut h = Histograms::new();
         h.record_ns("s", 0);
-        h.record(
-            "s",
-            Duration::from_secs(3600),
-        );
+        h.record("s", Duration::from_secs(3600));
         let s = &h.summaries()[0];
         assert_eq!(s.count, 2);
         assert!(s.max_ns >= MAX_NS - MAX_NS / 1000);

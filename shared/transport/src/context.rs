@@ -61,9 +61,17 @@ impl Default for PortOptions {
     }
 }
 
+/// The pub/sub service of a stream and its twin event service (same name).
+type Services<H> = (
+    publish_subscribe::PortFactory<ipc::Service, [u8], H>,
+    event::PortFactory<ipc::Service>,
+);
+
 /// 32-bit FNV-1a: a stable, dependency-free hash for the shared-memory prefix.
 fn fnv1a32(bytes: &[u8]) -> u32 {
-    bytes.iter().fold(0x811c_9dc5, |h, &b| (h ^ u32::from(b)).wrapping_mul(0x0100_0193))
+    bytes.iter().fold(0x811c_9dc5, |h, &b| {
+        (h ^ u32::from(b)).wrapping_mul(0x0100_0193)
+    })
 }
 
 /// One process's view of a pipeline namespace: its iceoryx2 node and configuration.
@@ -95,13 +103,18 @@ impl Transport {
     pub fn new(namespace: &Namespace, node_name: &str) -> Result<Self> {
         crate::shutdown::install()?;
         let config = Self::config_for(namespace)?;
-        let setup = |what: String, source: Option<Box<dyn std::error::Error + Send + Sync>>| Error::Setup {
-            namespace: namespace.to_string(),
-            what,
-            source,
-        };
-        let name = NodeName::new(node_name)
-            .map_err(|e| setup(format!("invalid node name {node_name:?}"), Some(Box::new(e))))?;
+        let setup =
+            |what: String, source: Option<Box<dyn std::error::Error + Send + Sync>>| Error::Setup {
+                namespace: namespace.to_string(),
+                what,
+                source,
+            };
+        let name = NodeName::new(node_name).map_err(|e| {
+            setup(
+                format!("invalid node name {node_name:?}"),
+                Some(Box::new(e)),
+            )
+        })?;
         let node = NodeBuilder::new()
             .name(&name)
             .config(&config)
@@ -182,13 +195,25 @@ impl Transport {
     }
 
     /// A publisher on `stream`.
-    pub fn publisher<H: WireHeader>(&self, stream: Stream, opts: PortOptions) -> Result<Publisher<H>> {
+    pub fn publisher<H: WireHeader>(
+        &self,
+        stream: Stream,
+        opts: PortOptions,
+    ) -> Result<Publisher<H>> {
         let name = self.namespace.service_name(stream);
         let delivery = opts.delivery.unwrap_or(stream.realtime_delivery());
         let (pubsub, event) = self.open_services::<H>(&name, delivery, opts.max_subscribers)?;
-        Publisher::create(name, pubsub, event, delivery, opts.max_payload_bytes, || {
-            self.node.blocking_cleanup_dead_nodes(std::time::Duration::from_millis(500));
-        })
+        Publisher::create(
+            name,
+            pubsub,
+            event,
+            delivery,
+            opts.max_payload_bytes,
+            || {
+                self.node
+                    .blocking_cleanup_dead_nodes(std::time::Duration::from_millis(500));
+            },
+        )
     }
 
     /// A subscriber on `stream`, reading every sample in order or only the newest.
@@ -209,16 +234,14 @@ impl Transport {
         name: &str,
         delivery: Delivery,
         max_subscribers: usize,
-    ) -> Result<(
-        publish_subscribe::PortFactory<ipc::Service, [u8], H>,
-        event::PortFactory<ipc::Service>,
-    )> {
+    ) -> Result<Services<H>> {
         let open_err = |what, e: Box<dyn std::error::Error + Send + Sync>| Error::Open {
             service: name.to_owned(),
             what,
             source: e,
         };
-        let service_name = ServiceName::new(name).map_err(|e| open_err("parse the service name", Box::new(e)))?;
+        let service_name =
+            ServiceName::new(name).map_err(|e| open_err("parse the service name", Box::new(e)))?;
         let (buffer, history, safe_overflow) = match delivery {
             Delivery::Latest => (1, 1, true),
             Delivery::Queue { depth } => (depth.max(1), 1, true),
@@ -242,7 +265,12 @@ impl Transport {
             Err(PublishSubscribeOpenOrCreateError::PublishSubscribeOpenError(
                 PublishSubscribeOpenError::IncompatibleTypes,
             )) => return Err(self.header_mismatch::<H>(name, &service_name)),
-            Err(e) => return Err(open_err("open or create the publish-subscribe service", Box::new(e))),
+            Err(e) => {
+                return Err(open_err(
+                    "open or create the publish-subscribe service",
+                    Box::new(e),
+                ));
+            }
         };
         let event = self
             .node

@@ -94,7 +94,11 @@ pub enum Error {
 }
 
 impl Error {
-    pub(crate) fn io(service: &str, what: &'static str, e: impl std::error::Error + Send + Sync + 'static) -> Self {
+    pub(crate) fn io(
+        service: &str,
+        what: &'static str,
+        e: impl std::error::Error + Send + Sync + 'static,
+    ) -> Self {
         Error::Io {
             service: service.to_owned(),
             what,

@@ -60,7 +60,13 @@ pub fn extrinsics(v: usize, frame_id: u64) -> [f64; 16] {
 }
 
 /// A complete demo frame header (planar RGB, `proprio_len` values) for `frame_id`.
-pub fn frame_header(frame_id: u64, views: u32, height: u32, width: u32, proprio_len: u32) -> FrameHeader {
+pub fn frame_header(
+    frame_id: u64,
+    views: u32,
+    height: u32,
+    width: u32,
+    proprio_len: u32,
+) -> FrameHeader {
     let mut h = FrameHeader {
         frame_id,
         t_capture_ns: r3dp_schemas::clock::monotonic_ns(),
@@ -81,7 +87,8 @@ pub fn frame_header(frame_id: u64, views: u32, height: u32, width: u32, proprio_
 /// True if `h` carries exactly the geometry [`frame_header`] writes for its frame id.
 pub fn geometry_matches(h: &FrameHeader) -> bool {
     (0..h.num_views as usize).all(|v| {
-        h.intrinsics[v] == intrinsics(v, h.width, h.height) && h.extrinsics[v] == extrinsics(v, h.frame_id)
+        h.intrinsics[v] == intrinsics(v, h.width, h.height)
+            && h.extrinsics[v] == extrinsics(v, h.frame_id)
     })
 }
 

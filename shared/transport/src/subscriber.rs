@@ -155,7 +155,10 @@ impl<H: WireHeader> Subscriber<H> {
     /// Validates a sample and updates the sequence bookkeeping.
     fn accept(&mut self, sample: Sample<ipc::Service, [u8], H>) -> Result<Received<H>> {
         let meta = *sample.user_header().meta();
-        if let Err(source) = sample.user_header().validate_with_payload(sample.payload().len()) {
+        if let Err(source) = sample
+            .user_header()
+            .validate_with_payload(sample.payload().len())
+        {
             self.stats.rejected += 1;
             tracing::warn!(service = %self.service, seq = meta.seq, error = %source, "rejected sample");
             return Err(Error::BadSample {

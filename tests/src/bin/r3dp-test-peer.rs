@@ -83,7 +83,10 @@ fn main() {
         let usage = e.chain().any(|c| {
             matches!(
                 c.downcast_ref::<r3dp_transport::Error>(),
-                Some(r3dp_transport::Error::HeaderMismatch { .. } | r3dp_transport::Error::Open { .. })
+                Some(
+                    r3dp_transport::Error::HeaderMismatch { .. }
+                        | r3dp_transport::Error::Open { .. }
+                )
             )
         });
         std::process::exit(if usage { 2 } else { 1 });
@@ -145,10 +148,18 @@ fn run(args: Args) -> Result<()> {
         Cmd::Open { header } => {
             match header {
                 HeaderArg::Frame => {
-                    tp.subscriber::<FrameHeader>(Stream::Frames, ReadMode::Queue, PortOptions::default())?;
+                    tp.subscriber::<FrameHeader>(
+                        Stream::Frames,
+                        ReadMode::Queue,
+                        PortOptions::default(),
+                    )?;
                 }
                 HeaderArg::Tensor => {
-                    tp.subscriber::<TensorHeader>(Stream::Frames, ReadMode::Queue, PortOptions::default())?;
+                    tp.subscriber::<TensorHeader>(
+                        Stream::Frames,
+                        ReadMode::Queue,
+                        PortOptions::default(),
+                    )?;
                 }
             }
             println!("opened");
