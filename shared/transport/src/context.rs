@@ -16,6 +16,8 @@ const PAYLOAD_ALIGNMENT: usize = 64;
 /// Longest `root path + prefix` iceoryx2 can live with: it names event sockets
 /// `<root><prefix><u128 listener id>.event`, and a Unix socket path holds at most 107 bytes.
 const MAX_ROOT_AND_PREFIX: usize = 107 - 39 - ".event".len();
+/// Event id a new notifier (publisher) emits; samples use the default id 0.
+const NOTIFIER_CREATED_EVENT: usize = 1;
 /// Samples a subscriber may hold at once (the one being processed plus one just received).
 const MAX_BORROWED: usize = 2;
 
@@ -276,6 +278,9 @@ impl Transport {
             .node
             .service_builder(&service_name)
             .event()
+            // A new publisher's notifier wakes waiting subscribers, which then connect to it at once
+            // (iceoryx2 connects a subscriber to a publisher inside its next `receive`).
+            .notifier_created_event(EventId::new(NOTIFIER_CREATED_EVENT))
             .max_notifiers(2)
             .max_listeners(max_subscribers + 1)
             .open_or_create()

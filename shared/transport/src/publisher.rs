@@ -17,10 +17,15 @@ pub struct Publisher<H: WireHeader> {
     notifier: Notifier<ipc::Service>,
     max_payload_bytes: usize,
     seq: u64,
+    lossless: bool,
+    unreached: u64,
     // Ports keep their service alive; the factory also answers `subscriber_count`.
     pubsub: publish_subscribe::PortFactory<ipc::Service, [u8], H>,
     _event: event::PortFactory<ipc::Service>,
 }
+
+/// How long [`Publisher::wait_for_subscribers`] gives subscribers to connect: three poll slices.
+const CONNECT_GRACE: std::time::Duration = std::time::Duration::from_millis(150);
 
 /// What one `send` did.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -102,6 +107,8 @@ impl<H: WireHeader> Publisher<H> {
             notifier,
             max_payload_bytes,
             seq: 0,
+            lossless: matches!(delivery, Delivery::Lossless { .. }),
+            unreached: 0,
             pubsub,
             _event: event,
         })
@@ -145,14 +152,23 @@ impl<H: WireHeader> Publisher<H> {
         loan.send()
     }
 
+    /// Lossless samples that missed a subscriber which existed but had not connected yet.
+    pub fn unreached(&self) -> u64 {
+        self.unreached
+    }
+
     /// Subscribers the service has now (connected or about to be).
     pub fn subscriber_count(&self) -> usize {
         self.pubsub.dynamic_config().number_of_subscribers()
     }
 
-    /// Waits until the service has at least `n` subscribers, `timeout` passes, or shutdown is
-    /// requested; returns whether there are `n`. A lossless stream only holds samples back for
-    /// subscribers that exist, so a producer that must not lose its first samples waits here first.
+    /// Waits until the service has at least `n` subscribers and they have had time to connect to this
+    /// publisher, `timeout` passes, or shutdown is requested; returns whether there are `n`.
+    ///
+    /// Why the grace period: iceoryx2 connects a subscriber to a new publisher inside the subscriber's
+    /// next `receive`, and until then a full buffer *discards* even on a lossless stream. Our
+    /// subscribers are woken by the publisher's creation event and poll at least every
+    /// [`shutdown::POLL_SLICE`] while waiting, so they connect within that time.
     pub fn wait_for_subscribers(&self, n: usize, timeout: std::time::Duration) -> Result<bool> {
         let deadline = std::time::Instant::now() + timeout;
         while self.subscriber_count() < n {
@@ -162,6 +178,7 @@ impl<H: WireHeader> Publisher<H> {
             std::thread::sleep(std::time::Duration::from_millis(1));
         }
         self.update_connections()?;
+        std::thread::sleep(CONNECT_GRACE);
         Ok(true)
     }
 
@@ -214,6 +231,17 @@ impl<H: WireHeader> Loan<'_, H> {
             .send()
             .map_err(|e| Error::io(service, "send", e))?;
         self.publisher.seq += 1;
+        if self.publisher.lossless && subscribers < self.publisher.subscriber_count() {
+            // iceoryx2 discards for a subscriber that exists but has not connected yet.
+            self.publisher.unreached += 1;
+            tracing::warn!(
+                service = %self.publisher.service,
+                seq,
+                reached = subscribers,
+                subscribers = self.publisher.subscriber_count(),
+                "lossless sample did not reach every subscriber (not yet connected)"
+            );
+        }
         // A failed wake-up only delays a waiting subscriber until its next poll slice.
         if let Err(e) = self.publisher.notifier.notify() {
             tracing::debug!(service = %self.publisher.service, error = ?e, "notify failed");
