@@ -12,6 +12,7 @@ pub mod conditional_unet1d;
 pub mod ddim;
 pub mod normalizer;
 pub mod prope;
+pub mod resnet;
 
 /// Errors of model construction and use that are not plain tensor errors.
 #[derive(Debug, thiserror::Error)]
