@@ -8,6 +8,7 @@
 //! Model code never opens files: callers build a `VarBuilder` (from a checkpoint, or seeded random
 //! weights with [`r3dp_nn::seeded_var_builder`]) and hand it in.
 
+pub mod block;
 pub mod conditional_unet1d;
 pub mod ddim;
 pub mod normalizer;
