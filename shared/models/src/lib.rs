@@ -11,6 +11,7 @@
 pub mod block;
 pub mod conditional_unet1d;
 pub mod ddim;
+pub mod dinov2;
 pub mod normalizer;
 pub mod prope;
 pub mod resnet;
