@@ -15,6 +15,7 @@ pub mod dinov2;
 pub mod normalizer;
 pub mod prope;
 pub mod resnet;
+pub mod tfpnet;
 
 /// Errors of model construction and use that are not plain tensor errors.
 #[derive(Debug, thiserror::Error)]

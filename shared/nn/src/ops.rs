@@ -13,7 +13,9 @@ fn tracked(ts: &[Option<&Tensor>]) -> bool {
 
 /// LayerNorm over the last dimension, `(x − mean) / sqrt(var + eps) · weight + bias`.
 pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>, eps: f64) -> Result<Tensor> {
+    // The fused kernel has no f64 version (and no backward).
     if let Some(b) = bias
+        && x.dtype() != candle_core::DType::F64
         && !tracked(&[Some(x), Some(weight), Some(b)])
     {
         return candle_nn::ops::layer_norm(&x.contiguous()?, weight, b, eps as f32);
