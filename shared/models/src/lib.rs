@@ -12,6 +12,7 @@ pub mod block;
 pub mod conditional_unet1d;
 pub mod ddim;
 pub mod dinov2;
+pub mod mvff;
 pub mod normalizer;
 pub mod prope;
 pub mod resnet;
