@@ -8,6 +8,7 @@
 //! iceoryx2 when `receive` returns it (the bytes are already in its address space), for the socket when
 //! `read_exact` has copied the last byte. Results come from HDR histograms.
 
+mod models;
 mod transport;
 
 use anyhow::Result;
@@ -24,6 +25,9 @@ struct Args {
 enum Cmd {
     /// iceoryx2 zero-copy vs Unix domain socket, one-way latency across two processes.
     Transport(transport::Args),
+    /// Per-frame latency of the fast-path models (TFPNet, ResNet + MVFF, 10-step DDIM) at CPU and
+    /// paper presets, random weights.
+    Models(models::Args),
     /// Internal: the receiving process of `transport`.
     #[command(hide = true)]
     TransportRx(transport::RxArgs),
@@ -33,6 +37,7 @@ fn main() {
     r3dp_telemetry::init("r3dp-perf", r3dp_telemetry::LogFormat::from_env());
     let result: Result<()> = match Args::parse().cmd {
         Cmd::Transport(a) => transport::run(a),
+        Cmd::Models(a) => models::run(a),
         Cmd::TransportRx(a) => transport::rx(a),
     };
     if let Err(e) = result {

@@ -57,7 +57,7 @@ impl Config {
             input_dim,
             global_cond_dim,
             diffusion_step_embed_dim: 64,
-            down_dims: vec![64, 128, 256],
+            down_dims: vec![32, 64, 128],
             kernel_size: 5,
             n_groups: 8,
             cond_predict_scale: true,

@@ -81,32 +81,52 @@ impl Module for BasicBlock {
 
 /// ResNet-18-GN up to `layer4`.
 pub struct ResNet18Gn {
+    width: usize,
     conv1: Tensor,
     bn1: GroupNorm,
     layers: Vec<BasicBlock>,
     norm: Normalization,
 }
 
-/// Channels of the last feature map.
+/// Channels of the last feature map of the standard (width 64) network.
 pub const FEATURE_DIM: usize = 512;
 
+/// torchvision's base width.
+pub const STANDARD_WIDTH: usize = 64;
+
 impl ResNet18Gn {
-    /// Builds the network from `vb` (torchvision key names).
-    pub fn new(norm: Normalization, vb: VarBuilder) -> Result<Self> {
+    /// Builds the network from `vb` (torchvision key names). `width` is the stem's channel count
+    /// (64 in torchvision; the stages have 1, 2, 4, 8 × width). Narrower networks keep the structure
+    /// and key names but not the checkpoint shapes: the CPU preset uses 32 to fit the 10 Hz budget.
+    pub fn new(norm: Normalization, width: usize, vb: VarBuilder) -> Result<Self> {
+        if width == 0 || width % 16 != 0 {
+            return Err(Error::Config {
+                model: "resnet18_gn",
+                field: "width",
+                value: width.to_string(),
+                expected: "a positive multiple of 16 (GroupNorm uses C/16 groups)".into(),
+            });
+        }
         let mut layers = Vec::new();
-        let mut c_in = 64;
-        for (l, c) in [64, 128, 256, 512].into_iter().enumerate() {
+        let mut c_in = width;
+        for (l, c) in [width, 2 * width, 4 * width, 8 * width].into_iter().enumerate() {
             let vb = vb.pp(format!("layer{}", l + 1));
             layers.push(BasicBlock::new(c_in, c, if l == 0 { 1 } else { 2 }, vb.pp("0"))?);
             layers.push(BasicBlock::new(c, c, 1, vb.pp("1"))?);
             c_in = c;
         }
         Ok(Self {
-            conv1: conv(3, 64, 7, vb.pp("conv1"))?,
-            bn1: gn(64, vb.pp("bn1"))?,
+            width,
+            conv1: conv(3, width, 7, vb.pp("conv1"))?,
+            bn1: gn(width, vb.pp("bn1"))?,
             layers,
             norm,
         })
+    }
+
+    /// Channels of the last feature map (8 × width).
+    pub fn feature_dim(&self) -> usize {
+        8 * self.width
     }
 
     /// Output grid `(h', w')` for an `h × w` input.
@@ -167,7 +187,7 @@ mod tests {
     #[test]
     fn token_grid_and_torchvision_key_names() {
         let vm = VarMap::new();
-        let net = ResNet18Gn::new(Normalization::ImageNet, r3dp_nn::seeded_vars(0, &vm, DType::F32, &Device::Cpu)).unwrap();
+        let net = ResNet18Gn::new(Normalization::ImageNet, STANDARD_WIDTH, r3dp_nn::seeded_vars(0, &vm, DType::F32, &Device::Cpu)).unwrap();
         let x = Tensor::full(0.5f32, (2, 3, 126, 224), &Device::Cpu).unwrap();
         let t = net.tokens(&x).unwrap();
         assert_eq!(ResNet18Gn::grid(126, 224), (4, 7));
@@ -200,7 +220,7 @@ mod tests {
     #[test]
     fn every_parameter_of_the_full_network_receives_a_gradient() {
         let vm = VarMap::new();
-        let net = ResNet18Gn::new(Normalization::DiffusionPolicy, r3dp_nn::seeded_vars(0, &vm, DType::F32, &Device::Cpu)).unwrap();
+        let net = ResNet18Gn::new(Normalization::DiffusionPolicy, 32, r3dp_nn::seeded_vars(0, &vm, DType::F32, &Device::Cpu)).unwrap();
         let x = Tensor::from_vec(r3dp_nn::init::randn_f32(3, 2 * 3 * 64 * 64), (2, 3, 64, 64), &Device::Cpu).unwrap();
         let g = net.tokens(&x).unwrap().sqr().unwrap().sum_all().unwrap().backward().unwrap();
         let missing: Vec<_> = vm.data().lock().unwrap().iter().filter(|(_, v)| g.get(v).is_none()).map(|(k, _)| k.clone()).collect();
@@ -209,8 +229,9 @@ mod tests {
 
     #[test]
     fn small_or_gray_images_are_rejected() {
-        let net = ResNet18Gn::new(Normalization::ImageNet, r3dp_nn::seeded_var_builder(0, DType::F32, &Device::Cpu)).unwrap();
+        let net = ResNet18Gn::new(Normalization::ImageNet, STANDARD_WIDTH, r3dp_nn::seeded_var_builder(0, DType::F32, &Device::Cpu)).unwrap();
         let e = net.tokens(&Tensor::zeros((1, 1, 64, 64), DType::F32, &Device::Cpu).unwrap()).unwrap_err();
         assert!(e.to_string().contains("(b, 3, h, w)"), "{e}");
+        assert!(ResNet18Gn::new(Normalization::ImageNet, 24, r3dp_nn::seeded_var_builder(0, DType::F32, &Device::Cpu)).is_err());
     }
 }

@@ -78,6 +78,10 @@ pub fn conv_transpose1d(
 /// Max pool with kernel 3, stride 2, padding 1 (the ResNet stem), on `(b, c, h, w)`. The maximum over
 /// nine shifted strided views; candle's pooling backward errors for kernel ≠ stride.
 pub fn max_pool2d_k3s2p1(x: &Tensor) -> Result<Tensor> {
+    if !x.track_op() {
+        // Inference: candle's kernel on a −∞-padded input (its backward is wrong, its forward is not).
+        return pad_const(&pad_const(x, 2, f64::MIN)?, 3, f64::MIN)?.max_pool2d_with_stride(3, 2);
+    }
     let (_, _, h, w) = x.dims4()?;
     let (h_out, w_out) = ((h - 1) / 2 + 1, (w - 1) / 2 + 1);
     let neg = f64::MIN;
@@ -197,7 +201,7 @@ mod tests {
     #[test]
     fn max_pool_matches_padded_builtin_and_has_gradients() {
         let x = t64(7, &[2, 3, 7, 6]);
-        let ours = max_pool2d_k3s2p1(&x).unwrap();
+        let ours = max_pool2d_k3s2p1(Var::from_tensor(&x).unwrap().as_tensor()).unwrap();
         let padded = pad_const(&pad_const(&x, 2, f64::MIN).unwrap(), 3, f64::MIN).unwrap();
         let builtin = padded.max_pool2d_with_stride(3, 2).unwrap();
         assert_eq!(ours.dims(), &[2, 3, 4, 3]);
