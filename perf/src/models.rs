@@ -72,7 +72,12 @@ fn paper() -> Preset {
     }
 }
 
-fn time(h: &mut Histograms, stage: &str, iters: usize, mut f: impl FnMut() -> Result<()>) -> Result<()> {
+fn time(
+    h: &mut Histograms,
+    stage: &str,
+    iters: usize,
+    mut f: impl FnMut() -> Result<()>,
+) -> Result<()> {
     for _ in 0..2 {
         f()?;
     }
@@ -92,23 +97,53 @@ fn run_preset(p: &Preset, iters: usize, h: &mut Histograms) -> Result<()> {
     let fd = p.tfp.feature_dim;
     let tfp = Tfpnet::new(&p.tfp, vb.pp("tfpnet"))?;
     let resnet = ResNet18Gn::new(Normalization::ImageNet, p.resnet_width, vb.pp("resnet"))?;
-    let mcfg = mvff::Config { dim: p.mvff_dim, num_heads: p.mvff_heads, feat2d_dim: resnet.feature_dim(), feature_dim: fd, num_taps: taps, geom: true };
+    let mcfg = mvff::Config {
+        dim: p.mvff_dim,
+        num_heads: p.mvff_heads,
+        feat2d_dim: resnet.feature_dim(),
+        feature_dim: fd,
+        num_taps: taps,
+        geom: true,
+    };
     let fuser = Mvff::new(&mcfg, vb.pp("mvff"))?;
     let ucfg = (p.unet)(ACTION_DIM, fuser.embedding_dim(VIEWS) + PROPRIO_DIM);
     let unet = ConditionalUnet1d::new(&ucfg, vb.pp("unet"))?;
     let sched = Ddim::new(ddim::Config::default())?;
 
-    let images = Tensor::from_vec(r3dp_nn::init::randn_f32(1, VIEWS * 3 * p.height * p.width), (VIEWS, 3, p.height, p.width), &dev)?
-        .affine(0.1, 0.5)?
-        .clamp(0.0, 1.0)?;
-    let prev = Tensor::from_vec(r3dp_nn::init::randn_f32(2, taps * VIEWS * gh * gw * fd), (taps, VIEWS, gh * gw, fd), &dev)?;
+    let images = Tensor::from_vec(
+        r3dp_nn::init::randn_f32(1, VIEWS * 3 * p.height * p.width),
+        (VIEWS, 3, p.height, p.width),
+        &dev,
+    )?
+    .affine(0.1, 0.5)?
+    .clamp(0.0, 1.0)?;
+    let prev = Tensor::from_vec(
+        r3dp_nn::init::randn_f32(2, taps * VIEWS * gh * gw * fd),
+        (taps, VIEWS, gh * gw, fd),
+        &dev,
+    )?;
     let (rh, rw) = ResNet18Gn::grid(p.height, p.width);
     let prope = Prope::new(p.mvff_dim / p.mvff_heads, rw, rh, DType::F32, &dev)?;
     let cam = |tx: f64| Camera {
-        k: [[0.9 * p.width as f64, 0.0, p.width as f64 / 2.0], [0.0, 0.9 * p.width as f64, p.height as f64 / 2.0], [0.0, 0.0, 1.0]],
-        t_cw: [[1.0, 0.0, 0.0, tx], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 1.0], [0.0, 0.0, 0.0, 1.0]],
+        k: [
+            [0.9 * p.width as f64, 0.0, p.width as f64 / 2.0],
+            [0.0, 0.9 * p.width as f64, p.height as f64 / 2.0],
+            [0.0, 0.0, 1.0],
+        ],
+        t_cw: [
+            [1.0, 0.0, 0.0, tx],
+            [0.0, 1.0, 0.0, 0.0],
+            [0.0, 0.0, 1.0, 1.0],
+            [0.0, 0.0, 0.0, 1.0],
+        ],
     };
-    let cams = Cameras::new(&[vec![cam(0.0), cam(0.4)]], p.width, p.height, DType::F32, &dev)?;
+    let cams = Cameras::new(
+        &[vec![cam(0.0), cam(0.4)]],
+        p.width,
+        p.height,
+        DType::F32,
+        &dev,
+    )?;
     let proprio = Tensor::zeros((1, PROPRIO_DIM), DType::F32, &dev)?;
 
     let name = p.name;
@@ -125,7 +160,11 @@ fn run_preset(p: &Preset, iters: usize, h: &mut Histograms) -> Result<()> {
     })?;
     let cond = Tensor::cat(&[&emb, &proprio], 1)?;
     time(h, &format!("{name}: DDIM 10 steps"), iters, || {
-        let x = Tensor::from_vec(r3dp_nn::init::randn_f32(3, HORIZON * ACTION_DIM), (1, HORIZON, ACTION_DIM), &dev)?;
+        let x = Tensor::from_vec(
+            r3dp_nn::init::randn_f32(3, HORIZON * ACTION_DIM),
+            (1, HORIZON, ACTION_DIM),
+            &dev,
+        )?;
         sched.sample(x, |x, t| unet.forward(x, &[t], &cond))?;
         Ok(())
     })?;
@@ -133,7 +172,11 @@ fn run_preset(p: &Preset, iters: usize, h: &mut Histograms) -> Result<()> {
         let f = tfp.forward(&prev, &images)?;
         let e = fuser.forward(&resnet.tokens(&images)?, &f, Some((&prope, &cams)))?;
         let c = Tensor::cat(&[&e, &proprio], 1)?;
-        let x = Tensor::from_vec(r3dp_nn::init::randn_f32(3, HORIZON * ACTION_DIM), (1, HORIZON, ACTION_DIM), &dev)?;
+        let x = Tensor::from_vec(
+            r3dp_nn::init::randn_f32(3, HORIZON * ACTION_DIM),
+            (1, HORIZON, ACTION_DIM),
+            &dev,
+        )?;
         sched.sample(x, |x, t| unet.forward(x, &[t], &c))?;
         Ok(())
     })?;
@@ -141,7 +184,10 @@ fn run_preset(p: &Preset, iters: usize, h: &mut Histograms) -> Result<()> {
 }
 
 pub fn run(a: Args) -> Result<()> {
-    ensure!(a.threads >= 1 && a.iters >= 1, "--threads and --iters must be at least 1");
+    ensure!(
+        a.threads >= 1 && a.iters >= 1,
+        "--threads and --iters must be at least 1"
+    );
     // SAFETY: no other thread exists yet; candle reads these once, at its first operation.
     unsafe {
         std::env::set_var("RAYON_NUM_THREADS", a.threads.to_string());
@@ -159,7 +205,10 @@ pub fn run(a: Args) -> Result<()> {
         a.threads
     );
     if let Some(dir) = &a.out {
-        write_atomic(&dir.join("models.md"), format!("```\n{table}```\n\n{} thread(s)\n", a.threads).as_bytes())?;
+        write_atomic(
+            &dir.join("models.md"),
+            format!("```\n{table}```\n\n{} thread(s)\n", a.threads).as_bytes(),
+        )?;
         write_atomic(&dir.join("models-histograms.json"), h.to_json().as_bytes())?;
     }
     Ok(())

@@ -625,8 +625,7 @@ mod tests {
         let n_params = vars.len() - 2;
         let r = r3dp_nn::gradcheck::check(
             |t| {
-                net
-                    .forward(&t[0], &[7, 60], &t[1])
+                net.forward(&t[0], &[7, 60], &t[1])
                     .map_err(candle_core::Error::wrap)
             },
             &vars,

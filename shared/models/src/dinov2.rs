@@ -107,14 +107,20 @@ fn cubic_weights(t: f64) -> [f64; 4] {
 /// with `scale = n_in / n_out`.
 pub fn aa_matrix(n_in: usize, n_out: usize) -> Vec<Vec<f64>> {
     let scale = n_in as f64 / n_out as f64;
-    let (support, inv) = if scale >= 1.0 { (2.0 * scale, 1.0 / scale) } else { (2.0, 1.0) };
+    let (support, inv) = if scale >= 1.0 {
+        (2.0 * scale, 1.0 / scale)
+    } else {
+        (2.0, 1.0)
+    };
     (0..n_out)
         .map(|i| {
             let center = scale * (i as f64 + 0.5);
             // C++ truncation towards zero, as the reference casts to int64.
             let xmin = ((center - support + 0.5) as i64).max(0) as usize;
             let xmax = ((center + support + 0.5) as i64).min(n_in as i64) as usize;
-            let w: Vec<f64> = (xmin..xmax).map(|j| cubic_aa((j as f64 - center + 0.5) * inv)).collect();
+            let w: Vec<f64> = (xmin..xmax)
+                .map(|j| cubic_aa((j as f64 - center + 0.5) * inv))
+                .collect();
             let total: f64 = w.iter().sum();
             let mut row = vec![0.0; n_in];
             for (j, wj) in (xmin..xmax).zip(w) {
@@ -145,7 +151,12 @@ pub fn bicubic_matrix(n_in: usize, n_out: usize, scale: f64) -> Vec<Vec<f64>> {
 
 fn matrix(rows: &[Vec<f64>], dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
     let (r, c) = (rows.len(), rows.first().map_or(0, Vec::len));
-    Tensor::from_vec(rows.iter().flatten().copied().collect::<Vec<_>>(), (r, c), dev)?.to_dtype(dtype)
+    Tensor::from_vec(
+        rows.iter().flatten().copied().collect::<Vec<_>>(),
+        (r, c),
+        dev,
+    )?
+    .to_dtype(dtype)
 }
 
 /// DINOv2 backbone.
@@ -164,7 +175,7 @@ impl DinoV2 {
     /// Builds the backbone from `vb` (DINOv2 key names).
     pub fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
         let c = cfg.embed_dim;
-        if cfg.num_heads == 0 || c % cfg.num_heads != 0 {
+        if cfg.num_heads == 0 || !c.is_multiple_of(cfg.num_heads) {
             return Err(Error::Config {
                 model: "dinov2",
                 field: "num_heads",
@@ -173,20 +184,61 @@ impl DinoV2 {
             });
         }
         let n0 = cfg.native_grid * cfg.native_grid;
-        let tn = Init::Randn { mean: 0.0, stdev: 0.02 };
+        let tn = Init::Randn {
+            mean: 0.0,
+            stdev: 0.02,
+        };
         let bound = 1.0 / ((3 * PATCH * PATCH) as f64).sqrt();
         Ok(Self {
-            cls_token: vb.get_with_hints((1, 1, c), "cls_token", Init::Randn { mean: 0.0, stdev: 1e-6 })?,
+            cls_token: vb.get_with_hints(
+                (1, 1, c),
+                "cls_token",
+                Init::Randn {
+                    mean: 0.0,
+                    stdev: 1e-6,
+                },
+            )?,
             pos_embed: vb.get_with_hints((1, n0 + 1, c), "pos_embed", tn)?,
             register_tokens: if cfg.num_register_tokens > 0 {
-                Some(vb.get_with_hints((1, cfg.num_register_tokens, c), "register_tokens", Init::Randn { mean: 0.0, stdev: 1e-6 })?)
+                Some(vb.get_with_hints(
+                    (1, cfg.num_register_tokens, c),
+                    "register_tokens",
+                    Init::Randn {
+                        mean: 0.0,
+                        stdev: 1e-6,
+                    },
+                )?)
             } else {
                 None
             },
-            proj_w: vb.pp("patch_embed.proj").get_with_hints((c, 3, PATCH, PATCH), "weight", Init::Uniform { lo: -bound, up: bound })?,
-            proj_b: vb.pp("patch_embed.proj").get_with_hints(c, "bias", Init::Uniform { lo: -bound, up: bound })?,
+            proj_w: vb.pp("patch_embed.proj").get_with_hints(
+                (c, 3, PATCH, PATCH),
+                "weight",
+                Init::Uniform {
+                    lo: -bound,
+                    up: bound,
+                },
+            )?,
+            proj_b: vb.pp("patch_embed.proj").get_with_hints(
+                c,
+                "bias",
+                Init::Uniform {
+                    lo: -bound,
+                    up: bound,
+                },
+            )?,
             blocks: (0..cfg.depth)
-                .map(|i| Block::new(c, cfg.num_heads, 4.0, false, 1e-6, cfg.ls_init, vb.pp("blocks").pp(i)))
+                .map(|i| {
+                    Block::new(
+                        c,
+                        cfg.num_heads,
+                        4.0,
+                        false,
+                        1e-6,
+                        cfg.ls_init,
+                        vb.pp("blocks").pp(i),
+                    )
+                })
                 .collect::<candle_core::Result<_>>()?,
             norm: LayerNorm::new(c, 1e-6, vb.pp("norm"))?,
             cfg: cfg.clone(),
@@ -235,13 +287,21 @@ impl DinoV2 {
         }
         let (gh, gw) = (h / PATCH, w / PATCH);
         let c = self.cfg.embed_dim;
-        let x = images.conv2d(&self.proj_w, 0, PATCH, 1, 1)?.broadcast_add(&self.proj_b.reshape((1, c, 1, 1))?)?;
+        let x = images
+            .conv2d(&self.proj_w, 0, PATCH, 1, 1)?
+            .broadcast_add(&self.proj_b.reshape((1, c, 1, 1))?)?;
         let x = x.flatten_from(2)?.transpose(1, 2)?; // (b, gh·gw, C)
-        let cls = (self.cls_token.broadcast_add(&self.pos_embed.narrow(1, 0, 1)?)?).broadcast_as((b, 1, c))?;
+        let cls = (self
+            .cls_token
+            .broadcast_add(&self.pos_embed.narrow(1, 0, 1)?)?)
+        .broadcast_as((b, 1, c))?;
         let x = x.broadcast_add(&self.patch_pos_embed(gh, gw)?)?;
         let mut parts = vec![cls.contiguous()?];
         if let Some(r) = &self.register_tokens {
-            parts.push(r.broadcast_as((b, self.cfg.num_register_tokens, c))?.contiguous()?);
+            parts.push(
+                r.broadcast_as((b, self.cfg.num_register_tokens, c))?
+                    .contiguous()?,
+            );
         }
         parts.push(x.contiguous()?);
         let mut x = Tensor::cat(&parts, 1)?;
@@ -257,8 +317,12 @@ impl DinoV2 {
 /// ImageNet normalisation of images in [0, 1], `(b, 3, h, w)`.
 pub fn imagenet_normalize(images: &Tensor) -> Result<Tensor> {
     let (dev, dt) = (images.device(), images.dtype());
-    let mean = Tensor::new(&[0.485f64, 0.456, 0.406], dev)?.to_dtype(dt)?.reshape((1, 3, 1, 1))?;
-    let std = Tensor::new(&[0.229f64, 0.224, 0.225], dev)?.to_dtype(dt)?.reshape((1, 3, 1, 1))?;
+    let mean = Tensor::new(&[0.485f64, 0.456, 0.406], dev)?
+        .to_dtype(dt)?
+        .reshape((1, 3, 1, 1))?;
+    let std = Tensor::new(&[0.229f64, 0.224, 0.225], dev)?
+        .to_dtype(dt)?
+        .reshape((1, 3, 1, 1))?;
     Ok(images.broadcast_sub(&mean)?.broadcast_div(&std)?)
 }
 
@@ -268,7 +332,15 @@ mod tests {
     use candle_nn::VarMap;
 
     fn small() -> Config {
-        Config { embed_dim: 16, depth: 2, num_heads: 2, num_register_tokens: 4, native_grid: 4, interpolation: Interpolation::Antialias, ls_init: 0.5 }
+        Config {
+            embed_dim: 16,
+            depth: 2,
+            num_heads: 2,
+            num_register_tokens: 4,
+            native_grid: 4,
+            interpolation: Interpolation::Antialias,
+            ls_init: 0.5,
+        }
     }
 
     #[test]
@@ -276,7 +348,10 @@ mod tests {
         for m in [aa_matrix(37, 37), bicubic_matrix(37, 37, 1.0)] {
             for (i, row) in m.iter().enumerate() {
                 for (j, &v) in row.iter().enumerate() {
-                    assert!((v - f64::from(u8::from(i == j))).abs() < 1e-12, "({i}, {j}) = {v}");
+                    assert!(
+                        (v - f64::from(u8::from(i == j))).abs() < 1e-12,
+                        "({i}, {j}) = {v}"
+                    );
                 }
             }
         }
@@ -316,47 +391,104 @@ mod tests {
         let vb = r3dp_nn::seeded_vars(0, &vm, DType::F32, &Device::Cpu);
         let model = DinoV2::new(&cfg, vb).unwrap();
         let pos = vm.data().lock().unwrap()["pos_embed"].clone();
-        pos.set(&Tensor::from_vec(pe, (1, n * n + 1, cfg.embed_dim), &Device::Cpu).unwrap()).unwrap();
-        let p = model.patch_pos_embed(2, 4).unwrap().squeeze(0).unwrap().to_vec2::<f32>().unwrap();
+        pos.set(&Tensor::from_vec(pe, (1, n * n + 1, cfg.embed_dim), &Device::Cpu).unwrap())
+            .unwrap();
+        let p = model
+            .patch_pos_embed(2, 4)
+            .unwrap()
+            .squeeze(0)
+            .unwrap()
+            .to_vec2::<f32>()
+            .unwrap();
         for (i, tok) in p.iter().enumerate() {
             let (r, c) = (i / 4, i % 4);
             assert!((tok[1] - c as f32).abs() < 1e-5, "column of token {i}");
-            let row_want: f64 = aa_matrix(4, 2)[r].iter().enumerate().map(|(j, w)| w * j as f64).sum();
+            let row_want: f64 = aa_matrix(4, 2)[r]
+                .iter()
+                .enumerate()
+                .map(|(j, w)| w * j as f64)
+                .sum();
             assert!((tok[0] as f64 - row_want).abs() < 1e-5, "row of token {i}");
         }
     }
 
     #[test]
     fn forward_shapes_and_bad_inputs() {
-        let m = DinoV2::new(&small(), r3dp_nn::seeded_var_builder(1, DType::F32, &Device::Cpu)).unwrap();
+        let m = DinoV2::new(
+            &small(),
+            r3dp_nn::seeded_var_builder(1, DType::F32, &Device::Cpu),
+        )
+        .unwrap();
         let x = Tensor::zeros((2, 3, 28, 42), DType::F32, &Device::Cpu).unwrap();
         assert_eq!(m.forward(&x).unwrap().dims(), &[2, 6, 16]);
-        let e = m.forward(&Tensor::zeros((1, 3, 30, 42), DType::F32, &Device::Cpu).unwrap()).unwrap_err();
+        let e = m
+            .forward(&Tensor::zeros((1, 3, 30, 42), DType::F32, &Device::Cpu).unwrap())
+            .unwrap_err();
         assert!(e.to_string().contains("multiples of 14"), "{e}");
     }
 
     #[test]
     fn every_parameter_receives_a_gradient() {
         let vm = VarMap::new();
-        let m = DinoV2::new(&small(), r3dp_nn::seeded_vars(2, &vm, DType::F32, &Device::Cpu)).unwrap();
-        let x = Tensor::from_vec(r3dp_nn::init::randn_f32(3, 2 * 3 * 28 * 42), (2, 3, 28, 42), &Device::Cpu).unwrap();
-        let g = m.forward(&x).unwrap().sqr().unwrap().sum_all().unwrap().backward().unwrap();
-        let missing: Vec<_> = vm.data().lock().unwrap().iter().filter(|(_, v)| g.get(v).is_none()).map(|(k, _)| k.clone()).collect();
+        let m = DinoV2::new(
+            &small(),
+            r3dp_nn::seeded_vars(2, &vm, DType::F32, &Device::Cpu),
+        )
+        .unwrap();
+        let x = Tensor::from_vec(
+            r3dp_nn::init::randn_f32(3, 2 * 3 * 28 * 42),
+            (2, 3, 28, 42),
+            &Device::Cpu,
+        )
+        .unwrap();
+        let g = m
+            .forward(&x)
+            .unwrap()
+            .sqr()
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        let missing: Vec<_> = vm
+            .data()
+            .lock()
+            .unwrap()
+            .iter()
+            .filter(|(_, v)| g.get(v).is_none())
+            .map(|(k, _)| k.clone())
+            .collect();
         assert!(missing.is_empty(), "no gradient for {missing:?}");
     }
 
     #[test]
     fn patch_embed_and_interpolated_pos_embed_gradients_match_finite_differences() {
-        let cfg = Config { depth: 1, ..small() };
+        let cfg = Config {
+            depth: 1,
+            ..small()
+        };
         let vm = VarMap::new();
         let m = DinoV2::new(&cfg, r3dp_nn::seeded_vars(4, &vm, DType::F64, &Device::Cpu)).unwrap();
         let x = candle_core::Var::from_tensor(
-            &Tensor::from_vec(r3dp_nn::init::randn_f32(5, 3 * 28 * 42).into_iter().map(f64::from).collect::<Vec<_>>(), (1, 3, 28, 42), &Device::Cpu).unwrap(),
+            &Tensor::from_vec(
+                r3dp_nn::init::randn_f32(5, 3 * 28 * 42)
+                    .into_iter()
+                    .map(f64::from)
+                    .collect::<Vec<_>>(),
+                (1, 3, 28, 42),
+                &Device::Cpu,
+            )
+            .unwrap(),
         )
         .unwrap();
         let mut vars = vec![x];
         vars.extend(vm.all_vars());
-        let r = r3dp_nn::gradcheck::check(|t| m.forward(&t[0]).map_err(candle_core::Error::wrap), &vars, 4).unwrap();
+        let r = r3dp_nn::gradcheck::check(
+            |t| m.forward(&t[0]).map_err(candle_core::Error::wrap),
+            &vars,
+            4,
+        )
+        .unwrap();
         assert!(r.max_rel_err < 1e-4, "{r:?}");
     }
 }

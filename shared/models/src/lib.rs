@@ -1,9 +1,20 @@
-//! The R3DP models in candle (f32 on CPU).
+//! The R3DP models in candle (f32 on CPU), one model per file, named as in the paper:
 //!
-//! Implemented so far (issue #4, fast path): the DDIM scheduler identical to diffusers' (`ddim`), the
-//! min–max action normaliser (`normalizer`), and Diffusion Policy's `ConditionalUnet1D` loading
-//! diffusion_policy's state-dict key names (`conditional_unet1d`). Each trainable layer is built from
-//! `r3dp-nn`, whose gradients are checked against finite differences.
+//! - [`ddim`]: the DDIM scheduler, identical to diffusers' (checked against a diffusers fixture);
+//! - [`conditional_unet1d`]: Diffusion Policy's noise-prediction U-Net, loading diffusion_policy's
+//!   state-dict names (checked against the original on a fixture);
+//! - [`normalizer`]: the min–max action normaliser to [−1, 1];
+//! - [`resnet`]: ResNet-18 with GroupNorm (2-D tokens);
+//! - [`prope`]: PRoPE multi-view attention (checked against the reference implementation);
+//! - [`mvff`]: the multi-view feature fuser;
+//! - [`block`]: transformer blocks shared by DINOv2, TFPNet and the VGGT aggregator (q/k norm, 2-D RoPE);
+//! - [`dinov2`]: DINOv2 with registers and PyTorch-exact positional-embedding interpolation;
+//! - [`tfpnet`]: the fast feature predictor `F_t = G(F_{t−1}, I_t)`;
+//! - [`policy`]: the observation encoder and action head of every ablation variant.
+//!
+//! Every trainable layer is built from `r3dp-nn`, whose gradients are checked against finite
+//! differences, and every model here has a gradient check (or, for the full ResNet and DINOv2, a
+//! "every parameter receives a gradient" check on top of per-block finite differences).
 //!
 //! Model code never opens files: callers build a `VarBuilder` (from a checkpoint, or seeded random
 //! weights with [`r3dp_nn::seeded_var_builder`]) and hand it in.
@@ -14,6 +25,7 @@ pub mod ddim;
 pub mod dinov2;
 pub mod mvff;
 pub mod normalizer;
+pub mod policy;
 pub mod prope;
 pub mod resnet;
 pub mod tfpnet;

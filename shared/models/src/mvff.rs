@@ -59,12 +59,17 @@ impl Mvff {
     /// Builds the fuser.
     pub fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
         let d = cfg.dim;
-        if cfg.num_heads == 0 || d % cfg.num_heads != 0 || (cfg.geom && (d / cfg.num_heads) % 8 != 0) {
+        if cfg.num_heads == 0
+            || !d.is_multiple_of(cfg.num_heads)
+            || (cfg.geom && !(d / cfg.num_heads).is_multiple_of(8))
+        {
             return Err(Error::Config {
                 model: "mvff",
                 field: "num_heads",
                 value: cfg.num_heads.to_string(),
-                expected: format!("a divisor of dim {d} leaving a head width that is a multiple of 8 (PRoPE)"),
+                expected: format!(
+                    "a divisor of dim {d} leaving a head width that is a multiple of 8 (PRoPE)"
+                ),
             });
         }
         Ok(Self {
@@ -96,7 +101,12 @@ impl Mvff {
     /// `tokens2d` `(V, h'·w', feat2d_dim)` on a `grid2d = (h', w')` grid; `feat3d` `(taps, V, P, D)`;
     /// `geometry`: the PRoPE tables for the 2-D grid and the cameras (required when `geom`).
     /// Returns the embedding `(1, V·dim)`.
-    pub fn forward(&self, tokens2d: &Tensor, feat3d: &Tensor, geometry: Option<(&Prope, &Cameras)>) -> Result<Tensor> {
+    pub fn forward(
+        &self,
+        tokens2d: &Tensor,
+        feat3d: &Tensor,
+        geometry: Option<(&Prope, &Cameras)>,
+    ) -> Result<Tensor> {
         let (v, n, _) = tokens2d.dims3()?;
         let (taps, v3, p, fd) = feat3d.dims4()?;
         if v3 != v || taps != self.cfg.num_taps || fd != self.cfg.feature_dim {
@@ -109,13 +119,22 @@ impl Mvff {
         }
         let d = self.cfg.dim;
         let q = self.proj2d.forward(tokens2d)?;
-        let kv = self.proj3d.forward(&feat3d.permute((1, 2, 0, 3))?.reshape((v, p, taps * fd))?)?;
-        let x = (&q + self.cross_attn.forward(&self.norm_q.forward(&q)?, &self.norm_kv.forward(&kv)?)?)?;
+        let kv = self
+            .proj3d
+            .forward(&feat3d.permute((1, 2, 0, 3))?.reshape((v, p, taps * fd))?)?;
+        let x = (&q
+            + self
+                .cross_attn
+                .forward(&self.norm_q.forward(&q)?, &self.norm_kv.forward(&kv)?)?)?;
 
         // Across views: one sequence of V·n tokens, camera-major.
         let h = self.cfg.num_heads;
         let y = self.norm_mv.forward(&x)?.reshape((1, v * n, d))?;
-        let qkv = self.mv_qkv.forward(&y)?.reshape((1, v * n, 3, h, d / h))?.permute((2, 0, 3, 1, 4))?;
+        let qkv = self
+            .mv_qkv
+            .forward(&y)?
+            .reshape((1, v * n, 3, h, d / h))?
+            .permute((2, 0, 3, 1, 4))?;
         let (qh, kh, vh) = (qkv.get(0)?, qkv.get(1)?, qkv.get(2)?);
         let a = if self.cfg.geom {
             let Some((prope, cams)) = geometry else {
@@ -130,7 +149,10 @@ impl Mvff {
         } else {
             attention(&qh, &kh, &vh)?
         };
-        let a = self.mv_proj.forward(&a.transpose(1, 2)?.reshape((1, v * n, d))?)?.reshape((v, n, d))?;
+        let a = self
+            .mv_proj
+            .forward(&a.transpose(1, 2)?.reshape((1, v * n, d))?)?
+            .reshape((v, n, d))?;
         let x = (x + a)?;
         let x = (&x + self.mlp.forward(&self.norm_mlp.forward(&x)?)?)?;
         let pooled = self.out_norm.forward(&x.mean(D::Minus2)?)?; // (V, d)
@@ -146,20 +168,50 @@ mod tests {
     use candle_nn::VarMap;
 
     fn cfg(geom: bool) -> Config {
-        Config { dim: 16, num_heads: 2, feat2d_dim: 12, feature_dim: 6, num_taps: 2, geom }
+        Config {
+            dim: 16,
+            num_heads: 2,
+            feat2d_dim: 12,
+            feature_dim: 6,
+            num_taps: 2,
+            geom,
+        }
     }
 
     fn rand64(seed: u64, shape: &[usize]) -> Tensor {
         let n = shape.iter().product();
-        Tensor::from_vec(r3dp_nn::init::randn_f32(seed, n).into_iter().map(f64::from).collect::<Vec<_>>(), shape, &Device::Cpu).unwrap()
+        Tensor::from_vec(
+            r3dp_nn::init::randn_f32(seed, n)
+                .into_iter()
+                .map(f64::from)
+                .collect::<Vec<_>>(),
+            shape,
+            &Device::Cpu,
+        )
+        .unwrap()
     }
 
     fn rig(dt: DType) -> Cameras {
         let cam = |a: f64, tx: f64| {
             let (s, c) = a.sin_cos();
-            Camera { k: [[60.0, 0.0, 32.0], [0.0, 60.0, 32.0], [0.0, 0.0, 1.0]], t_cw: [[c, 0.0, s, tx], [0.0, 1.0, 0.0, 0.0], [-s, 0.0, c, 1.0], [0.0, 0.0, 0.0, 1.0]] }
+            Camera {
+                k: [[60.0, 0.0, 32.0], [0.0, 60.0, 32.0], [0.0, 0.0, 1.0]],
+                t_cw: [
+                    [c, 0.0, s, tx],
+                    [0.0, 1.0, 0.0, 0.0],
+                    [-s, 0.0, c, 1.0],
+                    [0.0, 0.0, 0.0, 1.0],
+                ],
+            }
         };
-        Cameras::new(&[vec![cam(0.0, 0.0), cam(0.6, -0.3)]], 64, 64, dt, &Device::Cpu).unwrap()
+        Cameras::new(
+            &[vec![cam(0.0, 0.0), cam(0.6, -0.3)]],
+            64,
+            64,
+            dt,
+            &Device::Cpu,
+        )
+        .unwrap()
     }
 
     #[test]
@@ -173,10 +225,30 @@ mod tests {
         let a = with.forward(&t2, &t3, Some((&prope, &cams))).unwrap();
         let b = without.forward(&t2, &t3, None).unwrap();
         assert_eq!(a.dims(), &[1, 32]);
-        let diff = (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f64>().unwrap();
+        let diff = (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f64>()
+            .unwrap();
         assert!(diff > 1e-6, "PRoPE had no effect");
-        assert!(with.forward(&t2, &t3, None).unwrap_err().to_string().contains("camera geometry"));
-        let e = Mvff::new(&Config { num_heads: 4, ..cfg(true) }, r3dp_nn::seeded_var_builder(0, DType::F64, &Device::Cpu)).err().expect("head width 4 rejected");
+        assert!(
+            with.forward(&t2, &t3, None)
+                .unwrap_err()
+                .to_string()
+                .contains("camera geometry")
+        );
+        let e = Mvff::new(
+            &Config {
+                num_heads: 4,
+                ..cfg(true)
+            },
+            r3dp_nn::seeded_var_builder(0, DType::F64, &Device::Cpu),
+        )
+        .err()
+        .expect("head width 4 rejected");
         assert!(e.to_string().contains("multiple of 8"), "{e}");
     }
 
@@ -184,12 +256,27 @@ mod tests {
     fn gradients_match_finite_differences_with_and_without_geometry() {
         for geom in [true, false] {
             let vm = VarMap::new();
-            let net = Mvff::new(&cfg(geom), r3dp_nn::seeded_vars(3, &vm, DType::F64, &Device::Cpu)).unwrap();
+            let net = Mvff::new(
+                &cfg(geom),
+                r3dp_nn::seeded_vars(3, &vm, DType::F64, &Device::Cpu),
+            )
+            .unwrap();
             let prope = Prope::new(8, 2, 2, DType::F64, &Device::Cpu).unwrap();
             let cams = rig(DType::F64);
-            let mut vars = vec![Var::from_tensor(&rand64(4, &[2, 4, 12])).unwrap(), Var::from_tensor(&rand64(5, &[2, 2, 6, 6])).unwrap()];
+            let mut vars = vec![
+                Var::from_tensor(&rand64(4, &[2, 4, 12])).unwrap(),
+                Var::from_tensor(&rand64(5, &[2, 2, 6, 6])).unwrap(),
+            ];
             vars.extend(vm.all_vars());
-            let r = r3dp_nn::gradcheck::check(|t| net.forward(&t[0], &t[1], Some((&prope, &cams))).map_err(candle_core::Error::wrap), &vars, 4).unwrap();
+            let r = r3dp_nn::gradcheck::check(
+                |t| {
+                    net.forward(&t[0], &t[1], Some((&prope, &cams)))
+                        .map_err(candle_core::Error::wrap)
+                },
+                &vars,
+                4,
+            )
+            .unwrap();
             assert!(r.max_rel_err < 1e-4, "geom {geom}: {r:?}");
         }
     }

@@ -33,7 +33,14 @@ const STD: [f64; 3] = [0.229, 0.224, 0.225];
 fn conv(c_in: usize, c_out: usize, k: usize, vb: VarBuilder) -> candle_core::Result<Tensor> {
     // torchvision: kaiming_normal_(fan_out, relu).
     let std = (2.0 / (c_out * k * k) as f64).sqrt();
-    vb.get_with_hints((c_out, c_in, k, k), "weight", Init::Randn { mean: 0.0, stdev: std })
+    vb.get_with_hints(
+        (c_out, c_in, k, k),
+        "weight",
+        Init::Randn {
+            mean: 0.0,
+            stdev: std,
+        },
+    )
 }
 
 fn gn(c: usize, vb: VarBuilder) -> candle_core::Result<GroupNorm> {
@@ -52,7 +59,10 @@ struct BasicBlock {
 impl BasicBlock {
     fn new(c_in: usize, c_out: usize, stride: usize, vb: VarBuilder) -> candle_core::Result<Self> {
         let downsample = if stride != 1 || c_in != c_out {
-            Some((conv(c_in, c_out, 1, vb.pp("downsample").pp("0"))?, gn(c_out, vb.pp("downsample").pp("1"))?))
+            Some((
+                conv(c_in, c_out, 1, vb.pp("downsample").pp("0"))?,
+                gn(c_out, vb.pp("downsample").pp("1"))?,
+            ))
         } else {
             None
         };
@@ -69,7 +79,10 @@ impl BasicBlock {
 
 impl Module for BasicBlock {
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let h = self.bn1.forward(&x.conv2d(&self.conv1, 1, self.stride, 1, 1)?)?.relu()?;
+        let h = self
+            .bn1
+            .forward(&x.conv2d(&self.conv1, 1, self.stride, 1, 1)?)?
+            .relu()?;
         let h = self.bn2.forward(&h.conv2d(&self.conv2, 1, 1, 1, 1)?)?;
         let identity = match &self.downsample {
             Some((w, norm)) => norm.forward(&x.conv2d(w, 0, self.stride, 1, 1)?)?,
@@ -99,7 +112,7 @@ impl ResNet18Gn {
     /// (64 in torchvision; the stages have 1, 2, 4, 8 × width). Narrower networks keep the structure
     /// and key names but not the checkpoint shapes: the CPU preset uses 32 to fit the 10 Hz budget.
     pub fn new(norm: Normalization, width: usize, vb: VarBuilder) -> Result<Self> {
-        if width == 0 || width % 16 != 0 {
+        if width == 0 || !width.is_multiple_of(16) {
             return Err(Error::Config {
                 model: "resnet18_gn",
                 field: "width",
@@ -109,9 +122,17 @@ impl ResNet18Gn {
         }
         let mut layers = Vec::new();
         let mut c_in = width;
-        for (l, c) in [width, 2 * width, 4 * width, 8 * width].into_iter().enumerate() {
+        for (l, c) in [width, 2 * width, 4 * width, 8 * width]
+            .into_iter()
+            .enumerate()
+        {
             let vb = vb.pp(format!("layer{}", l + 1));
-            layers.push(BasicBlock::new(c_in, c, if l == 0 { 1 } else { 2 }, vb.pp("0"))?);
+            layers.push(BasicBlock::new(
+                c_in,
+                c,
+                if l == 0 { 1 } else { 2 },
+                vb.pp("0"),
+            )?);
             layers.push(BasicBlock::new(c, c, 1, vb.pp("1"))?);
             c_in = c;
         }
@@ -155,10 +176,17 @@ impl ResNet18Gn {
             Normalization::ImageNet => images.clone(),
             Normalization::DiffusionPolicy => images.affine(2.0, -1.0)?,
         };
-        let mean = Tensor::new(&MEAN, dev)?.to_dtype(dt)?.reshape((1, 3, 1, 1))?;
-        let std = Tensor::new(&STD, dev)?.to_dtype(dt)?.reshape((1, 3, 1, 1))?;
+        let mean = Tensor::new(&MEAN, dev)?
+            .to_dtype(dt)?
+            .reshape((1, 3, 1, 1))?;
+        let std = Tensor::new(&STD, dev)?
+            .to_dtype(dt)?
+            .reshape((1, 3, 1, 1))?;
         let x = x.broadcast_sub(&mean)?.broadcast_div(&std)?;
-        let x = self.bn1.forward(&x.conv2d(&self.conv1, 3, 2, 1, 1)?)?.relu()?;
+        let x = self
+            .bn1
+            .forward(&x.conv2d(&self.conv1, 3, 2, 1, 1)?)?
+            .relu()?;
         let mut x = max_pool2d_k3s2p1(&x)?;
         for b in &self.layers {
             x = b.forward(&x)?;
@@ -174,7 +202,9 @@ impl ResNet18Gn {
 
     /// Globally pooled features `(b, 512)` (DP's encoder output, for the DP-single / DP-multi variants).
     pub fn pooled(&self, images: &Tensor) -> Result<Tensor> {
-        Ok(r3dp_nn::conv::global_avg_pool2d(&self.feature_map(images)?)?)
+        Ok(r3dp_nn::conv::global_avg_pool2d(
+            &self.feature_map(images)?,
+        )?)
     }
 }
 
@@ -187,30 +217,62 @@ mod tests {
     #[test]
     fn token_grid_and_torchvision_key_names() {
         let vm = VarMap::new();
-        let net = ResNet18Gn::new(Normalization::ImageNet, STANDARD_WIDTH, r3dp_nn::seeded_vars(0, &vm, DType::F32, &Device::Cpu)).unwrap();
+        let net = ResNet18Gn::new(
+            Normalization::ImageNet,
+            STANDARD_WIDTH,
+            r3dp_nn::seeded_vars(0, &vm, DType::F32, &Device::Cpu),
+        )
+        .unwrap();
         let x = Tensor::full(0.5f32, (2, 3, 126, 224), &Device::Cpu).unwrap();
         let t = net.tokens(&x).unwrap();
         assert_eq!(ResNet18Gn::grid(126, 224), (4, 7));
         assert_eq!(t.dims(), &[2, 28, 512]);
         assert_eq!(ResNet18Gn::grid(168, 308), (6, 10));
-        let keys: std::collections::HashSet<String> = vm.data().lock().unwrap().keys().cloned().collect();
-        for k in ["conv1.weight", "bn1.weight", "layer1.0.conv1.weight", "layer2.0.downsample.0.weight", "layer4.1.bn2.bias"] {
+        let keys: std::collections::HashSet<String> =
+            vm.data().lock().unwrap().keys().cloned().collect();
+        for k in [
+            "conv1.weight",
+            "bn1.weight",
+            "layer1.0.conv1.weight",
+            "layer2.0.downsample.0.weight",
+            "layer4.1.bn2.bias",
+        ] {
             assert!(keys.contains(k), "{k}");
         }
         assert!(!keys.iter().any(|k| k.starts_with("fc")));
         let params: usize = vm.all_vars().iter().map(|v| v.elem_count()).sum();
-        assert_eq!(params, 11_176_512, "ResNet-18 without fc (GroupNorm has as many parameters as BatchNorm)");
+        assert_eq!(
+            params, 11_176_512,
+            "ResNet-18 without fc (GroupNorm has as many parameters as BatchNorm)"
+        );
     }
 
     fn var64(seed: u64, shape: &[usize]) -> Var {
         let n = shape.iter().product();
-        Var::from_tensor(&Tensor::from_vec(r3dp_nn::init::randn_f32(seed, n).into_iter().map(f64::from).collect::<Vec<_>>(), shape, &Device::Cpu).unwrap()).unwrap()
+        Var::from_tensor(
+            &Tensor::from_vec(
+                r3dp_nn::init::randn_f32(seed, n)
+                    .into_iter()
+                    .map(f64::from)
+                    .collect::<Vec<_>>(),
+                shape,
+                &Device::Cpu,
+            )
+            .unwrap(),
+        )
+        .unwrap()
     }
 
     #[test]
     fn basic_block_with_downsample_gradients_match_finite_differences() {
         let vm = VarMap::new();
-        let block = BasicBlock::new(16, 32, 2, r3dp_nn::seeded_vars(1, &vm, DType::F64, &Device::Cpu).pp("b")).unwrap();
+        let block = BasicBlock::new(
+            16,
+            32,
+            2,
+            r3dp_nn::seeded_vars(1, &vm, DType::F64, &Device::Cpu).pp("b"),
+        )
+        .unwrap();
         let mut vars = vec![var64(2, &[2, 16, 6, 6])];
         vars.extend(vm.all_vars());
         let r = r3dp_nn::gradcheck::check(|t| block.forward(&t[0]), &vars, 8).unwrap();
@@ -220,18 +282,57 @@ mod tests {
     #[test]
     fn every_parameter_of_the_full_network_receives_a_gradient() {
         let vm = VarMap::new();
-        let net = ResNet18Gn::new(Normalization::DiffusionPolicy, 32, r3dp_nn::seeded_vars(0, &vm, DType::F32, &Device::Cpu)).unwrap();
-        let x = Tensor::from_vec(r3dp_nn::init::randn_f32(3, 2 * 3 * 64 * 64), (2, 3, 64, 64), &Device::Cpu).unwrap();
-        let g = net.tokens(&x).unwrap().sqr().unwrap().sum_all().unwrap().backward().unwrap();
-        let missing: Vec<_> = vm.data().lock().unwrap().iter().filter(|(_, v)| g.get(v).is_none()).map(|(k, _)| k.clone()).collect();
+        let net = ResNet18Gn::new(
+            Normalization::DiffusionPolicy,
+            32,
+            r3dp_nn::seeded_vars(0, &vm, DType::F32, &Device::Cpu),
+        )
+        .unwrap();
+        let x = Tensor::from_vec(
+            r3dp_nn::init::randn_f32(3, 2 * 3 * 64 * 64),
+            (2, 3, 64, 64),
+            &Device::Cpu,
+        )
+        .unwrap();
+        let g = net
+            .tokens(&x)
+            .unwrap()
+            .sqr()
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        let missing: Vec<_> = vm
+            .data()
+            .lock()
+            .unwrap()
+            .iter()
+            .filter(|(_, v)| g.get(v).is_none())
+            .map(|(k, _)| k.clone())
+            .collect();
         assert!(missing.is_empty(), "no gradient for {missing:?}");
     }
 
     #[test]
     fn small_or_gray_images_are_rejected() {
-        let net = ResNet18Gn::new(Normalization::ImageNet, STANDARD_WIDTH, r3dp_nn::seeded_var_builder(0, DType::F32, &Device::Cpu)).unwrap();
-        let e = net.tokens(&Tensor::zeros((1, 1, 64, 64), DType::F32, &Device::Cpu).unwrap()).unwrap_err();
+        let net = ResNet18Gn::new(
+            Normalization::ImageNet,
+            STANDARD_WIDTH,
+            r3dp_nn::seeded_var_builder(0, DType::F32, &Device::Cpu),
+        )
+        .unwrap();
+        let e = net
+            .tokens(&Tensor::zeros((1, 1, 64, 64), DType::F32, &Device::Cpu).unwrap())
+            .unwrap_err();
         assert!(e.to_string().contains("(b, 3, h, w)"), "{e}");
-        assert!(ResNet18Gn::new(Normalization::ImageNet, 24, r3dp_nn::seeded_var_builder(0, DType::F32, &Device::Cpu)).is_err());
+        assert!(
+            ResNet18Gn::new(
+                Normalization::ImageNet,
+                24,
+                r3dp_nn::seeded_var_builder(0, DType::F32, &Device::Cpu)
+            )
+            .is_err()
+        );
     }
 }

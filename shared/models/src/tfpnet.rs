@@ -88,12 +88,19 @@ impl Tfpnet {
     /// `prev_norm`, `cross_attn`, `mlp_norm`, `mlp`, `heads.{t}`).
     pub fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
         if cfg.taps.is_empty() {
-            return Err(Error::Config { model: "tfpnet", field: "taps", value: "[]".into(), expected: "at least one tap layer".into() });
+            return Err(Error::Config {
+                model: "tfpnet",
+                field: "taps",
+                value: "[]".into(),
+                expected: "at least one tap layer".into(),
+            });
         }
         let c = cfg.dino.embed_dim;
         let ctx = cfg.taps.len() * cfg.feature_dim;
         let blocks = |kind: &str| -> candle_core::Result<Vec<Block>> {
-            (0..cfg.aa_depth).map(|i| Block::new(c, cfg.num_heads, 4.0, true, 1e-5, 0.01, vb.pp(kind).pp(i))).collect()
+            (0..cfg.aa_depth)
+                .map(|i| Block::new(c, cfg.num_heads, 4.0, true, 1e-5, 0.01, vb.pp(kind).pp(i)))
+                .collect()
         };
         Ok(Self {
             dino: DinoV2::new(&cfg.dino, vb.pp("dino"))?,
@@ -104,7 +111,9 @@ impl Tfpnet {
             cross_attn: CrossAttention::new(c, ctx, cfg.num_heads, vb.pp("cross_attn"))?,
             mlp_norm: LayerNorm::new(c, 1e-5, vb.pp("mlp_norm"))?,
             mlp: Mlp::new(c, 4 * c, vb.pp("mlp"))?,
-            heads: (0..cfg.taps.len()).map(|t| linear(c, cfg.feature_dim, true, vb.pp("heads").pp(t))).collect::<candle_core::Result<_>>()?,
+            heads: (0..cfg.taps.len())
+                .map(|t| linear(c, cfg.feature_dim, true, vb.pp("heads").pp(t)))
+                .collect::<candle_core::Result<_>>()?,
             cfg: cfg.clone(),
         })
     }
@@ -132,14 +141,25 @@ impl Tfpnet {
         }
         let c = self.cfg.dino.embed_dim;
         let mut x = self.dino.forward(&dinov2::imagenet_normalize(images)?)?; // (V, n, C)
-        let rope = Rope2d::new(&Rope2d::vggt_positions(0, gh, gw), c / self.cfg.num_heads, 100.0, x.dtype(), x.device())?;
+        let rope = Rope2d::new(
+            &Rope2d::vggt_positions(0, gh, gw),
+            c / self.cfg.num_heads,
+            100.0,
+            x.dtype(),
+            x.device(),
+        )?;
         for (fb, gb) in self.frame_blocks.iter().zip(&self.global_blocks) {
             x = fb.forward(&x, Some(&rope))?;
-            x = gb.forward(&x.reshape((1, v * n, c))?, Some(&rope))?.reshape((v, n, c))?;
+            x = gb
+                .forward(&x.reshape((1, v * n, c))?, Some(&rope))?
+                .reshape((v, n, c))?;
         }
         let ctx = prev.permute((1, 2, 0, 3))?.reshape((v, n, taps * d))?;
         let ctx = self.prev_norm.forward(&ctx)?;
-        let x = (&x + self.cross_attn.forward(&self.cross_norm.forward(&x)?, &ctx)?)?;
+        let x = (&x
+            + self
+                .cross_attn
+                .forward(&self.cross_norm.forward(&x)?, &ctx)?)?;
         let x = (&x + self.mlp.forward(&self.mlp_norm.forward(&x)?)?)?;
         let out: Vec<Tensor> = self
             .heads
@@ -159,7 +179,15 @@ mod tests {
 
     fn tiny() -> Config {
         Config {
-            dino: dinov2::Config { embed_dim: 16, depth: 1, num_heads: 2, num_register_tokens: 4, native_grid: 4, interpolation: dinov2::Interpolation::Antialias, ls_init: 0.5 },
+            dino: dinov2::Config {
+                embed_dim: 16,
+                depth: 1,
+                num_heads: 2,
+                num_register_tokens: 4,
+                native_grid: 4,
+                interpolation: dinov2::Interpolation::Antialias,
+                ls_init: 0.5,
+            },
             aa_depth: 1,
             num_heads: 2,
             feature_dim: 8,
@@ -169,29 +197,54 @@ mod tests {
 
     fn rand64(seed: u64, shape: &[usize]) -> Tensor {
         let n = shape.iter().product();
-        Tensor::from_vec(r3dp_nn::init::randn_f32(seed, n).into_iter().map(f64::from).collect::<Vec<_>>(), shape, &Device::Cpu).unwrap()
+        Tensor::from_vec(
+            r3dp_nn::init::randn_f32(seed, n)
+                .into_iter()
+                .map(f64::from)
+                .collect::<Vec<_>>(),
+            shape,
+            &Device::Cpu,
+        )
+        .unwrap()
     }
 
     #[test]
     fn predicts_a_feature_of_the_previous_features_shape() {
-        let net = Tfpnet::new(&tiny(), r3dp_nn::seeded_var_builder(0, DType::F64, &Device::Cpu)).unwrap();
+        let net = Tfpnet::new(
+            &tiny(),
+            r3dp_nn::seeded_var_builder(0, DType::F64, &Device::Cpu),
+        )
+        .unwrap();
         let prev = rand64(1, &[2, 2, 6, 8]);
         let images = rand64(2, &[2, 3, 28, 42]).affine(0.1, 0.5).unwrap();
         let out = net.forward(&prev, &images).unwrap();
         assert_eq!(out.dims(), prev.dims());
-        let e = net.forward(&rand64(3, &[2, 2, 5, 8]), &images).unwrap_err().to_string();
+        let e = net
+            .forward(&rand64(3, &[2, 2, 5, 8]), &images)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("6 patches (2×3)"), "{e}");
     }
 
     #[test]
     fn gradients_match_finite_differences() {
         let vm = VarMap::new();
-        let net = Tfpnet::new(&tiny(), r3dp_nn::seeded_vars(4, &vm, DType::F64, &Device::Cpu)).unwrap();
+        let net = Tfpnet::new(
+            &tiny(),
+            r3dp_nn::seeded_vars(4, &vm, DType::F64, &Device::Cpu),
+        )
+        .unwrap();
         let prev = Var::from_tensor(&rand64(5, &[2, 2, 6, 8])).unwrap();
-        let images = Var::from_tensor(&rand64(6, &[2, 3, 28, 42]).affine(0.1, 0.5).unwrap()).unwrap();
+        let images =
+            Var::from_tensor(&rand64(6, &[2, 3, 28, 42]).affine(0.1, 0.5).unwrap()).unwrap();
         let mut vars = vec![prev, images];
         vars.extend(vm.all_vars());
-        let r = r3dp_nn::gradcheck::check(|t| net.forward(&t[0], &t[1]).map_err(candle_core::Error::wrap), &vars, 3).unwrap();
+        let r = r3dp_nn::gradcheck::check(
+            |t| net.forward(&t[0], &t[1]).map_err(candle_core::Error::wrap),
+            &vars,
+            3,
+        )
+        .unwrap();
         assert!(r.max_rel_err < 1e-4, "{r:?}");
     }
 }
