@@ -20,6 +20,7 @@
 //! weights with [`r3dp_nn::seeded_var_builder`]) and hand it in.
 
 pub mod block;
+pub mod checkpoint;
 pub mod conditional_unet1d;
 pub mod ddim;
 pub mod dinov2;
@@ -29,6 +30,7 @@ pub mod policy;
 pub mod prope;
 pub mod resnet;
 pub mod tfpnet;
+pub mod vggt;
 
 /// Errors of model construction and use that are not plain tensor errors.
 #[derive(Debug, thiserror::Error)]
@@ -56,6 +58,14 @@ pub enum Error {
         actual: Vec<usize>,
         /// What was expected.
         expected: String,
+    },
+    /// A checkpoint does not fit the model: every missing, mis-shaped or unexpected tensor.
+    #[error("loading {path}: {}", problems.join("; "))]
+    Checkpoint {
+        /// The file.
+        path: String,
+        /// One line per problem.
+        problems: Vec<String>,
     },
     /// A tensor operation failed.
     #[error(transparent)]

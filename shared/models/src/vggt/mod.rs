@@ -1,0 +1,292 @@
+//! VGGT (Wang et al., CVPR 2025), R3DP's slow system (paper §4.1, `F^S3D = VGGT(I)`), following
+//! `facebookresearch/vggt`: the [`Aggregator`] (DINOv2 patch embed, then alternating frame / global
+//! attention with per-frame camera and register tokens) and the DPT depth head ([`DptHead`]). Camera,
+//! point and track heads are not implemented; their checkpoint keys are skipped.
+//!
+//! The architecture is inferred from a checkpoint's tensor shapes ([`Config::from_shapes`]); only the
+//! DPT tap layers come from configuration. Presets: [`Config::vggt_1b`] (the official model) and
+//! [`Config::cpu_small`].
+
+mod aggregator;
+mod dpt_head;
+
+pub use aggregator::{Aggregator, AggregatorOutput, PATCH_START_IDX};
+pub use dpt_head::DptHead;
+
+use crate::dinov2;
+use crate::{Error, Result};
+use candle_core::Tensor;
+use candle_nn::VarBuilder;
+use std::collections::HashMap;
+
+/// The whole architecture.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Config {
+    /// Aggregator width C (outputs are 2C).
+    pub embed_dim: usize,
+    /// Alternating frame/global layers.
+    pub depth: usize,
+    /// Heads of the aggregator blocks.
+    pub num_heads: usize,
+    /// The DINOv2 patch embed.
+    pub dino: dinov2::Config,
+    /// DPT fusion width (`features`).
+    pub dpt_features: usize,
+    /// DPT per-level widths (`out_channels`).
+    pub dpt_out_channels: [usize; 4],
+    /// Aggregator layers the DPT head reads.
+    pub dpt_taps: [usize; 4],
+}
+
+impl Config {
+    /// VGGT-1B: ViT-L/14-reg4 patch embed, 24 layers of width 1024, DPT taps 4, 11, 17, 23.
+    pub fn vggt_1b() -> Self {
+        Self {
+            embed_dim: 1024,
+            depth: 24,
+            num_heads: 16,
+            dino: dinov2::Config::vit_large_reg4(),
+            dpt_features: 256,
+            dpt_out_channels: [256, 512, 1024, 1024],
+            dpt_taps: [4, 11, 17, 23],
+        }
+    }
+
+    /// A small model for CPU tests and the CPU pipeline: width 128, 8 layers, a 4-block patch embed.
+    pub fn cpu_small() -> Self {
+        Self {
+            embed_dim: 128,
+            depth: 8,
+            num_heads: 2,
+            dino: dinov2::Config {
+                embed_dim: 128,
+                depth: 4,
+                num_heads: 2,
+                num_register_tokens: 4,
+                native_grid: 37,
+                interpolation: dinov2::Interpolation::Antialias,
+                ls_init: 1.0,
+            },
+            dpt_features: 32,
+            dpt_out_channels: [16, 32, 64, 64],
+            dpt_taps: [1, 3, 5, 7],
+        }
+    }
+
+    /// Infers the architecture from checkpoint tensor shapes (official key names): C from
+    /// `aggregator.camera_token`, layers from the `frame_blocks` present, heads from the q-norm width,
+    /// the patch embed's width, depth, registers and native grid from its tensors (its heads from the
+    /// DINOv2 variant of that width), and the DPT widths from `projects.*` and `scratch.layer1_rn`.
+    pub fn from_shapes(shapes: &HashMap<String, Vec<usize>>, dpt_taps: [usize; 4]) -> Result<Self> {
+        let get = |k: &str| -> Result<&Vec<usize>> {
+            shapes.get(k).ok_or_else(|| Error::Config {
+                model: "vggt",
+                field: "checkpoint",
+                value: format!("no tensor {k}"),
+                expected: "official VGGT key names (aggregator.*, depth_head.*)".into(),
+            })
+        };
+        let dim = |k: &str, i: usize| -> Result<usize> {
+            get(k)?.get(i).copied().ok_or_else(|| Error::Config {
+                model: "vggt",
+                field: "checkpoint",
+                value: format!("{k} has shape {:?}", shapes[k]),
+                expected: format!("at least {} dimensions", i + 1),
+            })
+        };
+        let count = |prefix: &str| (0..).take_while(|i| shapes.contains_key(&format!("{prefix}.{i}.norm1.weight"))).count();
+        let embed_dim = dim("aggregator.camera_token", 3)?;
+        let depth = count("aggregator.frame_blocks");
+        let head_dim = dim("aggregator.frame_blocks.0.attn.q_norm.weight", 0)?;
+        let dino_dim = dim("aggregator.patch_embed.cls_token", 2)?;
+        let n0 = dim("aggregator.patch_embed.pos_embed", 1)? - 1;
+        let native_grid = (n0 as f64).sqrt().round() as usize;
+        let dino_heads = match dino_dim {
+            384 => 6,
+            768 => 12,
+            1024 => 16,
+            1536 => 24,
+            d => d / 64,
+        };
+        let regs = shapes.get("aggregator.patch_embed.register_tokens").map_or(0, |s| s[1]);
+        if native_grid * native_grid != n0 || head_dim == 0 || embed_dim % head_dim != 0 || depth == 0 {
+            return Err(Error::Config {
+                model: "vggt",
+                field: "checkpoint",
+                value: format!("pos_embed tokens {n0}, q_norm width {head_dim}, width {embed_dim}, {depth} layers"),
+                expected: "a square positional grid, heads dividing the width, at least one layer".into(),
+            });
+        }
+        let oc = |k: usize| dim(&format!("depth_head.projects.{k}.weight"), 0);
+        let cfg = Self {
+            embed_dim,
+            depth,
+            num_heads: embed_dim / head_dim,
+            dino: dinov2::Config {
+                embed_dim: dino_dim,
+                depth: count("aggregator.patch_embed.blocks"),
+                num_heads: dino_heads,
+                num_register_tokens: regs,
+                native_grid,
+                interpolation: dinov2::Interpolation::Antialias,
+                ls_init: 1.0,
+            },
+            dpt_features: dim("depth_head.scratch.layer1_rn.weight", 0)?,
+            dpt_out_channels: [oc(0)?, oc(1)?, oc(2)?, oc(3)?],
+            dpt_taps,
+        };
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Checks that the taps exist and widths agree.
+    pub fn validate(&self) -> Result<()> {
+        if let Some(&t) = self.dpt_taps.iter().find(|&&t| t >= self.depth) {
+            return Err(Error::Config {
+                model: "vggt",
+                field: "dpt_taps",
+                value: format!("{:?}", self.dpt_taps),
+                expected: format!("layer indices below the model's {} layers (tap {t} is out of range)", self.depth),
+            });
+        }
+        if self.dino.embed_dim != self.embed_dim {
+            return Err(Error::Config {
+                model: "vggt",
+                field: "patch_embed",
+                value: self.dino.embed_dim.to_string(),
+                expected: format!("the aggregator width {}", self.embed_dim),
+            });
+        }
+        Ok(())
+    }
+}
+
+/// Aggregator + depth head.
+pub struct Vggt {
+    /// The aggregator.
+    pub aggregator: Aggregator,
+    /// The DPT depth head.
+    pub depth_head: DptHead,
+    cfg: Config,
+}
+
+/// What a forward pass returns.
+pub struct VggtOutput {
+    /// The aggregator's outputs (layers kept, `[S, P, 2C]`) and the DINO patch tokens.
+    pub tokens: AggregatorOutput,
+    /// Depth `[S, H, W]`.
+    pub depth: Tensor,
+    /// Confidence `[S, H, W]`, ≥ 1.
+    pub depth_conf: Tensor,
+}
+
+impl Vggt {
+    /// Builds the model; `vb` at the checkpoint root (keys `aggregator.*`, `depth_head.*`).
+    pub fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
+        cfg.validate()?;
+        Ok(Self {
+            aggregator: Aggregator::new(cfg, vb.pp("aggregator"))?,
+            depth_head: DptHead::new(cfg, vb.pp("depth_head"))?,
+            cfg: cfg.clone(),
+        })
+    }
+
+    /// The architecture.
+    pub fn config(&self) -> &Config {
+        &self.cfg
+    }
+
+    /// `images` `[S, 3, H, W]` in [0, 1]; keeps the aggregator layers in `keep` (the DPT taps are always
+    /// computed and kept).
+    pub fn forward(&self, images: &Tensor, keep: &[usize]) -> Result<VggtOutput> {
+        let mut layers: Vec<usize> = keep.iter().chain(&self.cfg.dpt_taps).copied().collect();
+        layers.sort_unstable();
+        layers.dedup();
+        let tokens = self.aggregator.forward(images, &layers)?;
+        let (_, _, h, w) = images.dims4()?;
+        let (depth, depth_conf) = self.depth_head.forward(&tokens, h, w)?;
+        Ok(VggtOutput { tokens, depth, depth_conf })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::checkpoint;
+    use candle_core::{DType, Device};
+    use candle_nn::VarMap;
+
+    fn tiny() -> Config {
+        Config {
+            embed_dim: 64,
+            depth: 3,
+            num_heads: 2,
+            dino: dinov2::Config { embed_dim: 64, depth: 1, num_heads: 1, num_register_tokens: 4, native_grid: 4, interpolation: dinov2::Interpolation::Antialias, ls_init: 1.0 },
+            dpt_features: 16,
+            dpt_out_channels: [8, 16, 32, 32],
+            dpt_taps: [0, 1, 2, 2],
+        }
+    }
+
+    fn write_checkpoint(cfg: &Config, dir: &std::path::Path) -> std::path::PathBuf {
+        let vm = VarMap::new();
+        Vggt::new(cfg, r3dp_nn::seeded_vars(9, &vm, DType::F32, &Device::Cpu)).unwrap();
+        std::fs::create_dir_all(dir).unwrap();
+        let p = dir.join("vggt-tiny.safetensors");
+        vm.save(&p).unwrap();
+        p
+    }
+
+    fn tmp(tag: &str) -> std::path::PathBuf {
+        std::env::temp_dir().join(format!("r3dp-vggt-{tag}-{}", std::process::id()))
+    }
+
+    #[test]
+    fn official_key_names_load_with_the_architecture_inferred_from_shapes() {
+        let dir = tmp("load");
+        let path = write_checkpoint(&tiny(), &dir);
+        let (st, shapes) = checkpoint::shapes(&path).unwrap();
+        let cfg = Config::from_shapes(&shapes, tiny().dpt_taps).unwrap();
+        assert_eq!(cfg, tiny());
+        let (model, skipped) = checkpoint::load(&path, st, &["aggregator.", "depth_head."], &[], DType::F32, |vb| Vggt::new(&cfg, vb)).unwrap();
+        assert_eq!(skipped, 0);
+        let images = Tensor::full(0.5f32, (2, 3, 28, 42), &Device::Cpu).unwrap();
+        let out = model.forward(&images, &[0, 1, 2]).unwrap();
+        assert_eq!(out.tokens.layers[&2].dims(), &[2, 5 + 6, 128]);
+        assert_eq!(out.tokens.dino_patch_tokens.dims(), &[2, 6, 64]);
+        assert_eq!(out.depth.dims(), &[2, 28, 42]);
+        let min_conf = out.depth_conf.min_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(min_conf >= 1.0);
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+
+    #[test]
+    fn missing_unexpected_and_misshaped_tensors_are_all_listed() {
+        let dir = tmp("bad");
+        let path = write_checkpoint(&tiny(), &dir);
+        let mut t = candle_core::safetensors::load(&path, &Device::Cpu).unwrap();
+        t.remove("depth_head.scratch.output_conv1.bias");
+        t.insert("aggregator.bogus".into(), Tensor::zeros(3, DType::F32, &Device::Cpu).unwrap());
+        t.insert("aggregator.frame_blocks.0.ls1.gamma".into(), Tensor::zeros(63, DType::F32, &Device::Cpu).unwrap());
+        t.insert("camera_head.trunk.0.norm1.weight".into(), Tensor::zeros(4, DType::F32, &Device::Cpu).unwrap());
+        let bad = dir.join("bad.safetensors");
+        candle_core::safetensors::save(&t, &bad).unwrap();
+        let (st, _) = checkpoint::shapes(&bad).unwrap();
+        let e = match checkpoint::load(&bad, st, &["aggregator.", "depth_head."], &[], DType::F32, |vb| Vggt::new(&tiny(), vb)) {
+            Err(e) => e.to_string(),
+            Ok(_) => panic!("a broken checkpoint loaded"),
+        };
+        assert!(e.contains("missing depth_head.scratch.output_conv1.bias: expected [8]"), "{e}");
+        assert!(e.contains("unexpected aggregator.bogus: found [3]"), "{e}");
+        assert!(e.contains("aggregator.frame_blocks.0.ls1.gamma: expected [64], found [63]"), "{e}");
+        assert!(!e.contains("camera_head"), "{e}");
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+
+    #[test]
+    fn taps_beyond_the_model_are_rejected() {
+        let cfg = Config { dpt_taps: [0, 1, 2, 3], ..tiny() };
+        let e = cfg.validate().unwrap_err().to_string();
+        assert!(e.contains("tap 3 is out of range"), "{e}");
+    }
+}
