@@ -3,6 +3,7 @@
 //! Exit codes: 0 ok, 1 runtime failure, 2 usage or configuration error.
 
 mod demo;
+mod vggt_cmd;
 
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
@@ -29,9 +30,20 @@ enum Cmd {
         #[command(flatten)]
         demo: demo::DemoArgs,
     },
+    /// VGGT, the slow encoder: run it offline (e.g. to cache teacher features for TFPNet training).
+    Vggt {
+        #[command(subcommand)]
+        cmd: VggtCmd,
+    },
     /// Internal: the synthetic camera process of the demo.
     #[command(hide = true)]
     DemoCamera(demo::CameraArgs),
+}
+
+#[derive(Subcommand)]
+enum VggtCmd {
+    /// Aggregator layers, backbone patch tokens, depth and confidence of a stack of images.
+    Run(vggt_cmd::RunArgs),
 }
 
 fn main() {
@@ -50,6 +62,7 @@ fn main() {
         }
         Cmd::Up { config: None, demo } => demo::run(demo),
         Cmd::DemoCamera(a) => demo::camera(a),
+        Cmd::Vggt { cmd: VggtCmd::Run(a) } => vggt_cmd::run(a),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

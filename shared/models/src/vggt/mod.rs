@@ -283,6 +283,79 @@ mod tests {
         std::fs::remove_dir_all(dir).unwrap();
     }
 
+    /// The weights of tests/data/REFERENCE.md §D, from a formula of the key name (not shipped).
+    struct FormulaWeights;
+
+    impl candle_nn::var_builder::SimpleBackend for FormulaWeights {
+        fn get(&self, s: candle_core::Shape, name: &str, _: candle_nn::Init, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+            let phase = (name.bytes().map(u64::from).sum::<u64>() % 1000) as f64 / 100.0;
+            let big = ["aggregator.camera_token", "aggregator.register_token", "aggregator.patch_embed.cls_token", "aggregator.patch_embed.register_tokens", "aggregator.patch_embed.pos_embed"];
+            let (offset, amp) = if ["norm.weight", "norm1.weight", "norm2.weight", "q_norm.weight", "k_norm.weight"].iter().any(|e| name.ends_with(e)) {
+                (1.0, 0.05)
+            } else if name.ends_with(".gamma") {
+                (0.1, 0.05)
+            } else if big.contains(&name) {
+                (0.0, 0.5)
+            } else {
+                (0.0, 0.05)
+            };
+            let v: Vec<f32> = (0..s.elem_count()).map(|i| (offset + amp * (phase + 0.7 * i as f64).sin()) as f32).collect();
+            Tensor::from_vec(v, s, dev)?.to_dtype(dtype)
+        }
+        fn get_unchecked(&self, name: &str, _: DType, _: &Device) -> candle_core::Result<Tensor> {
+            candle_core::bail!("{name}: shape needed")
+        }
+        fn contains_tensor(&self, _: &str) -> bool {
+            true
+        }
+    }
+
+    fn reference_config() -> Config {
+        Config {
+            embed_dim: 384,
+            depth: 2,
+            num_heads: 6,
+            dino: dinov2::Config { depth: 2, ..dinov2::Config::vit_small_reg4() },
+            dpt_features: 32,
+            dpt_out_channels: [16, 32, 64, 64],
+            dpt_taps: [0, 0, 1, 1],
+        }
+    }
+
+    #[test]
+    fn matches_the_official_pytorch_vggt_on_non_square_inputs() {
+        let path = format!("{}/../../tests/data/vggt_tiny_reference.safetensors", env!("CARGO_MANIFEST_DIR"));
+        let f = candle_core::safetensors::load(&path, &Device::Cpu).unwrap_or_else(|e| panic!("{path}: {e}"));
+        let vb = VarBuilder::from_backend(Box::new(FormulaWeights), DType::F32, Device::Cpu);
+        let model = Vggt::new(&reference_config(), vb).unwrap();
+        for (tag, h, w) in [("s28x42", 28, 42), ("s126x224", 126, 224), ("s168x308", 168, 308)] {
+            let n = 2 * 3 * h * w;
+            let img: Vec<f32> = (0..n).map(|i| (0.5 + 0.45 * (0.013 * i as f64 + 0.3).sin()) as f32).collect();
+            let images = Tensor::from_vec(img, (2, 3, h, w), &Device::Cpu).unwrap();
+            let out = model.forward(&images, &[0, 1]).unwrap();
+            let stride = f.get(&format!("{tag}.stride")).map_or(1, |t| t.to_vec1::<f32>().unwrap()[0] as usize);
+            let sub = |t: &Tensor| -> Vec<f32> { t.flatten_all().unwrap().to_vec1::<f32>().unwrap().into_iter().step_by(stride).collect() };
+            // The reference stores the larger sizes already subsampled (`flat[::stride]`).
+            let refv = |k: &str| -> Vec<f32> { f[&format!("{tag}.{k}")].flatten_all().unwrap().to_vec1::<f32>().unwrap() };
+            let ln = |v: Vec<f32>, off: f32| -> Vec<f32> { v.into_iter().map(|x| (x - off).ln()).collect() };
+            let checks: [(&str, Vec<f32>, Vec<f32>); 5] = [
+                ("layer.0", sub(&out.tokens.layers[&0]), refv("layer.0")),
+                ("layer.1", sub(&out.tokens.layers[&1]), refv("layer.1")),
+                ("dino_patch_tokens", sub(&out.tokens.dino_patch_tokens), refv("dino_patch_tokens")),
+                // depth and confidence hardly vary with these weights: compare their logarithms.
+                ("ln depth", ln(sub(&out.depth), 0.0), ln(refv("depth"), 0.0)),
+                ("ln(conf - 1)", ln(sub(&out.depth_conf), 1.0), ln(refv("depth_conf"), 1.0)),
+            ];
+            for (name, ours, theirs) in checks {
+                assert_eq!(ours.len(), theirs.len(), "{tag} {name}: element count");
+                let max_ref = theirs.iter().fold(0f32, |m, v| m.max(v.abs()));
+                let max_d = ours.iter().zip(&theirs).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+                eprintln!("{tag} {name}: max |Δ| / max |ref| = {:.2e}", max_d / max_ref);
+                assert!(max_d / max_ref <= 1e-4, "{tag} {name}: max |Δ| / max |ref| = {}", max_d / max_ref);
+            }
+        }
+    }
+
     #[test]
     fn taps_beyond_the_model_are_rejected() {
         let cfg = Config { dpt_taps: [0, 1, 2, 3], ..tiny() };
