@@ -9,6 +9,7 @@
 //! `read_exact` has copied the last byte. Results come from HDR histograms.
 
 mod models;
+mod vggt;
 mod transport;
 
 use anyhow::Result;
@@ -28,6 +29,8 @@ enum Cmd {
     /// Per-frame latency of the fast-path models (TFPNet, ResNet + MVFF, 10-step DDIM) at CPU and
     /// paper presets, random weights.
     Models(models::Args),
+    /// VGGT forward latency, effective GFLOP/s against measured matmul GFLOP/s, and peak RSS.
+    Vggt(vggt::Args),
     /// Internal: the receiving process of `transport`.
     #[command(hide = true)]
     TransportRx(transport::RxArgs),
@@ -38,6 +41,7 @@ fn main() {
     let result: Result<()> = match Args::parse().cmd {
         Cmd::Transport(a) => transport::run(a),
         Cmd::Models(a) => models::run(a),
+        Cmd::Vggt(a) => vggt::run(a),
         Cmd::TransportRx(a) => transport::rx(a),
     };
     if let Err(e) = result {
