@@ -52,7 +52,7 @@ fn cpu() -> Preset {
         height: 126,
         width: 224,
         tfp: tfpnet::Config::cpu_small(256, vec![1, 3, 5, 7]),
-        resnet_width: 32,
+        resnet_width: 16,
         mvff_dim: 64,
         mvff_heads: 2,
         unet: conditional_unet1d::Config::cpu_small,

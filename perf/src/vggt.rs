@@ -13,6 +13,7 @@ pub enum Preset {
     /// CPU preset, 2 views at 126×224.
     CpuSmall,
     /// The official VGGT-1B architecture, 2 views at 168×308.
+    #[value(name = "vggt-1b")]
     Vggt1b,
 }
 

@@ -11,6 +11,7 @@ use std::path::{Path, PathBuf};
 #[derive(Clone, Copy, clap::ValueEnum)]
 pub enum Preset {
     /// The official VGGT-1B architecture.
+    #[value(name = "vggt-1b")]
     Vggt1b,
     /// The small CPU architecture.
     CpuSmall,

@@ -110,7 +110,7 @@ pub const STANDARD_WIDTH: usize = 64;
 impl ResNet18Gn {
     /// Builds the network from `vb` (torchvision key names). `width` is the stem's channel count
     /// (64 in torchvision; the stages have 1, 2, 4, 8 × width). Narrower networks keep the structure
-    /// and key names but not the checkpoint shapes: the CPU preset uses 32 to fit the 10 Hz budget.
+    /// and key names but not the checkpoint shapes: the CPU preset uses 16 to fit the 10 Hz budget on one core.
     pub fn new(norm: Normalization, width: usize, vb: VarBuilder) -> Result<Self> {
         if width == 0 || !width.is_multiple_of(16) {
             return Err(Error::Config {
