@@ -24,6 +24,14 @@ use crate::{Error, Result};
 use candle_core::Tensor;
 use candle_nn::VarBuilder;
 
+/// The paper's policy defaults (R3DP training hyperparameters table): predict 8 steps from 1
+/// observation and execute all 8.
+pub const HORIZON: usize = 8;
+/// Observations per prediction.
+pub const N_OBS_STEPS: usize = 1;
+/// Steps of each chunk that are executed.
+pub const N_ACTION_STEPS: usize = 8;
+
 /// The compared systems.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Deserialize)]
 #[serde(rename_all = "kebab-case")]
