@@ -9,8 +9,8 @@
 //! `read_exact` has copied the last byte. Results come from HDR histograms.
 
 mod models;
-mod vggt;
 mod transport;
+mod vggt;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};

@@ -46,14 +46,19 @@ fn aggregator_flops(cfg: &Config, s: usize, n: usize) -> f64 {
     let (sf, d) = (s as f64, cfg.embed_dim as f64);
     let dino_tokens = (n + 1 + cfg.dino.num_register_tokens) as f64;
     let p = (n + 5) as f64;
-    let dino = cfg.dino.depth as f64 * sf * block(dino_tokens, dino_tokens, cfg.dino.embed_dim as f64);
+    let dino =
+        cfg.dino.depth as f64 * sf * block(dino_tokens, dino_tokens, cfg.dino.embed_dim as f64);
     let frame = cfg.depth as f64 * sf * block(p, p, d);
     let global = cfg.depth as f64 * block(sf * p, sf * p, d);
     dino + frame + global
 }
 
 fn matmul_gflops() -> Result<f64> {
-    let a = Tensor::from_vec(r3dp_nn::init::randn_f32(1, 1024 * 1024), (1024, 1024), &Device::Cpu)?;
+    let a = Tensor::from_vec(
+        r3dp_nn::init::randn_f32(1, 1024 * 1024),
+        (1024, 1024),
+        &Device::Cpu,
+    )?;
     let _ = a.matmul(&a)?;
     let t = Instant::now();
     let reps = 10;
@@ -64,7 +69,10 @@ fn matmul_gflops() -> Result<f64> {
 }
 
 pub fn run(a: Args) -> Result<()> {
-    ensure!(a.iters >= 1 && a.threads >= 1, "--iters and --threads must be at least 1");
+    ensure!(
+        a.iters >= 1 && a.threads >= 1,
+        "--iters and --threads must be at least 1"
+    );
     // SAFETY: no other thread exists yet; candle reads these once, at its first operation.
     unsafe {
         std::env::set_var("RAYON_NUM_THREADS", a.threads.to_string());
@@ -72,14 +80,28 @@ pub fn run(a: Args) -> Result<()> {
     }
     let (cfg, h, w, name) = match a.preset {
         Preset::CpuSmall => (Config::cpu_small(), 126, 224, "vggt cpu-small, 2×126×224"),
-        Preset::Vggt1b => (Config::vggt_1b(), 168, 308, "vggt-1b (random weights), 2×168×308"),
+        Preset::Vggt1b => (
+            Config::vggt_1b(),
+            168,
+            308,
+            "vggt-1b (random weights), 2×168×308",
+        ),
     };
     let gflops_mm = matmul_gflops()?;
     let t0 = Instant::now();
-    let model = Vggt::new(&cfg, r3dp_nn::seeded_var_builder(0, DType::F32, &Device::Cpu))?;
+    let model = Vggt::new(
+        &cfg,
+        r3dp_nn::seeded_var_builder(0, DType::F32, &Device::Cpu),
+    )?;
     let init_s = t0.elapsed().as_secs_f64();
     let rss_model = peak_rss_mib()?;
-    let images = Tensor::from_vec(r3dp_nn::init::randn_f32(2, 2 * 3 * h * w), (2, 3, h, w), &Device::Cpu)?.affine(0.1, 0.5)?.clamp(0.0, 1.0)?;
+    let images = Tensor::from_vec(
+        r3dp_nn::init::randn_f32(2, 2 * 3 * h * w),
+        (2, 3, h, w),
+        &Device::Cpu,
+    )?
+    .affine(0.1, 0.5)?
+    .clamp(0.0, 1.0)?;
     let keep = cfg.dpt_taps.to_vec();
     model.forward(&images, &keep)?;
     let mut hist = Histograms::new();
@@ -103,6 +125,9 @@ pub fn run(a: Args) -> Result<()> {
         init_s,
         peak_rss_mib()?
     );
-    println!("reproduce: {}", std::env::args().collect::<Vec<_>>().join(" "));
+    println!(
+        "reproduce: {}",
+        std::env::args().collect::<Vec<_>>().join(" ")
+    );
     Ok(())
 }

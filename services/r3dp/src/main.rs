@@ -62,7 +62,9 @@ fn main() {
         }
         Cmd::Up { config: None, demo } => demo::run(demo),
         Cmd::DemoCamera(a) => demo::camera(a),
-        Cmd::Vggt { cmd: VggtCmd::Run(a) } => vggt_cmd::run(a),
+        Cmd::Vggt {
+            cmd: VggtCmd::Run(a),
+        } => vggt_cmd::run(a),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

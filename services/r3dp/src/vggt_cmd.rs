@@ -43,14 +43,32 @@ pub struct RunArgs {
 }
 
 fn read_images(path: &Path) -> Result<Tensor> {
-    let mut t = candle_core::safetensors::load(path, &Device::Cpu).with_context(|| format!("reading {}", path.display()))?;
+    let mut t = candle_core::safetensors::load(path, &Device::Cpu)
+        .with_context(|| format!("reading {}", path.display()))?;
     let keys: Vec<String> = t.keys().cloned().collect();
     let Some(images) = t.remove("images") else {
-        bail!("{}: no tensor `images` (found: {})", path.display(), if keys.is_empty() { "none".into() } else { keys.join(", ") });
+        bail!(
+            "{}: no tensor `images` (found: {})",
+            path.display(),
+            if keys.is_empty() {
+                "none".into()
+            } else {
+                keys.join(", ")
+            }
+        );
     };
     let dims = images.dims().to_vec();
-    ensure!(dims.len() == 4, "{}: `images` has shape {dims:?}, expected [S, 3, H, W]", path.display());
-    ensure!(dims[1] == 3, "{}: `images` has {} channels, expected 3 (RGB)", path.display(), dims[1]);
+    ensure!(
+        dims.len() == 4,
+        "{}: `images` has shape {dims:?}, expected [S, 3, H, W]",
+        path.display()
+    );
+    ensure!(
+        dims[1] == 3,
+        "{}: `images` has {} channels, expected 3 (RGB)",
+        path.display(),
+        dims[1]
+    );
     ensure!(
         dims[2] > 0 && dims[3] > 0 && dims[2] % 14 == 0 && dims[3] % 14 == 0,
         "{}: image size {}×{} (H×W) is not a multiple of 14 in both sides (e.g. 126×224 or 168×308)",
@@ -58,33 +76,62 @@ fn read_images(path: &Path) -> Result<Tensor> {
         dims[2],
         dims[3]
     );
-    ensure!(images.dtype() == DType::F32, "{}: `images` is {:?}, expected f32", path.display(), images.dtype());
+    ensure!(
+        images.dtype() == DType::F32,
+        "{}: `images` is {:?}, expected f32",
+        path.display(),
+        images.dtype()
+    );
     let v = images.flatten_all()?.to_vec1::<f32>()?;
     if let Some(i) = v.iter().position(|x| !x.is_finite()) {
-        bail!("{}: `images` holds a non-finite value ({}) at flat index {i}", path.display(), v[i]);
+        bail!(
+            "{}: `images` holds a non-finite value ({}) at flat index {i}",
+            path.display(),
+            v[i]
+        );
     }
-    let (lo, hi) = v.iter().fold((f32::MAX, f32::MIN), |(a, b), &x| (a.min(x), b.max(x)));
+    let (lo, hi) = v
+        .iter()
+        .fold((f32::MAX, f32::MIN), |(a, b), &x| (a.min(x), b.max(x)));
     if lo < 0.0 || hi > 1.0 {
-        tracing::warn!(min = lo, max = hi, "images are outside [0, 1]; VGGT expects RGB in [0, 1]");
+        tracing::warn!(
+            min = lo,
+            max = hi,
+            "images are outside [0, 1]; VGGT expects RGB in [0, 1]"
+        );
     }
     Ok(images)
 }
 
 /// Loads the checkpoint (architecture from its shapes) or builds the preset with random weights.
 fn model(a: &RunArgs) -> Result<Vggt> {
-    let taps = match &a.taps {
-        Some(t) => Some([t[0], t[1], t[2], t[3]]),
-        None => None,
-    };
+    let taps = a.taps.as_ref().map(|t| [t[0], t[1], t[2], t[3]]);
     match &a.weights {
         Some(path) => {
             let (st, shapes) = checkpoint::shapes(path)?;
             let cfg = Config::from_shapes(&shapes, taps.unwrap_or([4, 11, 17, 23]))?;
-            let (m, skipped) = checkpoint::load(path, st, &["aggregator.", "depth_head."], &["aggregator.patch_embed.mask_token"], DType::F32, |vb| Vggt::new(&cfg, vb))?;
+            let (m, skipped) = checkpoint::load(
+                path,
+                st,
+                &["aggregator.", "depth_head."],
+                &["aggregator.patch_embed.mask_token"],
+                DType::F32,
+                |vb| Vggt::new(&cfg, vb),
+            )?;
             if skipped > 0 {
-                tracing::info!(skipped, "skipped tensors of heads this runtime does not use (camera_head, point_head, track_head)");
+                tracing::info!(
+                    skipped,
+                    "skipped tensors of heads this runtime does not use (camera_head, point_head, track_head)"
+                );
             }
-            tracing::info!(embed_dim = cfg.embed_dim, layers = cfg.depth, heads = cfg.num_heads, dino_blocks = cfg.dino.depth, "loaded {}", path.display());
+            tracing::info!(
+                embed_dim = cfg.embed_dim,
+                layers = cfg.depth,
+                heads = cfg.num_heads,
+                dino_blocks = cfg.dino.depth,
+                "loaded {}",
+                path.display()
+            );
             Ok(m)
         }
         None => {
@@ -96,7 +143,10 @@ fn model(a: &RunArgs) -> Result<Vggt> {
                 cfg.dpt_taps = t;
             }
             tracing::info!(seed = a.seed, "no --weights: seeded random weights");
-            Ok(Vggt::new(&cfg, r3dp_nn::seeded_var_builder(a.seed, DType::F32, &Device::Cpu))?)
+            Ok(Vggt::new(
+                &cfg,
+                r3dp_nn::seeded_var_builder(a.seed, DType::F32, &Device::Cpu),
+            )?)
         }
     }
 }
@@ -111,9 +161,14 @@ fn colour(t: f32) -> [u8; 3] {
 }
 
 fn write_png(path: &Path, depth: &[f32], h: usize, w: usize) -> Result<()> {
-    let (lo, hi) = depth.iter().fold((f32::MAX, f32::MIN), |(a, b), &x| (a.min(x), b.max(x)));
+    let (lo, hi) = depth
+        .iter()
+        .fold((f32::MAX, f32::MIN), |(a, b), &x| (a.min(x), b.max(x)));
     let span = (hi - lo).max(1e-12);
-    let rgb: Vec<u8> = depth.iter().flat_map(|&d| colour((d - lo) / span)).collect();
+    let rgb: Vec<u8> = depth
+        .iter()
+        .flat_map(|&d| colour((d - lo) / span))
+        .collect();
     let mut buf = Vec::new();
     {
         let mut enc = png::Encoder::new(&mut buf, w as u32, h as u32);
@@ -131,9 +186,21 @@ pub fn run(a: RunArgs) -> Result<()> {
     let layers: Vec<usize> = (0..net.config().depth).collect();
     let t0 = std::time::Instant::now();
     let out = net.forward(&images, &layers)?;
-    tracing::info!(elapsed_ms = t0.elapsed().as_millis() as u64, frames = images.dim(0)?, "forward done");
-    let mut tensors: HashMap<String, Tensor> = out.tokens.layers.into_iter().map(|(i, t)| (format!("layer.{i}"), t)).collect();
-    tensors.insert("patch_start_idx".into(), Tensor::new(&[PATCH_START_IDX as f32], &Device::Cpu)?);
+    tracing::info!(
+        elapsed_ms = t0.elapsed().as_millis() as u64,
+        frames = images.dim(0)?,
+        "forward done"
+    );
+    let mut tensors: HashMap<String, Tensor> = out
+        .tokens
+        .layers
+        .into_iter()
+        .map(|(i, t)| (format!("layer.{i}"), t))
+        .collect();
+    tensors.insert(
+        "patch_start_idx".into(),
+        Tensor::new(&[PATCH_START_IDX as f32], &Device::Cpu)?,
+    );
     tensors.insert("dino_patch_tokens".into(), out.tokens.dino_patch_tokens);
     tensors.insert("depth".into(), out.depth.clone());
     tensors.insert("depth_conf".into(), out.depth_conf);
@@ -142,7 +209,8 @@ pub fn run(a: RunArgs) -> Result<()> {
     if let Some(dir) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
-    candle_core::safetensors::save(&tensors, &tmp).with_context(|| format!("writing {}", tmp.display()))?;
+    candle_core::safetensors::save(&tensors, &tmp)
+        .with_context(|| format!("writing {}", tmp.display()))?;
     std::fs::rename(&tmp, &a.out).with_context(|| format!("renaming to {}", a.out.display()))?;
     println!("wrote {} ({} tensors)", a.out.display(), tensors.len());
     if let Some(dir) = &a.png {

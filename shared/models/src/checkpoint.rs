@@ -14,12 +14,22 @@ use std::collections::{BTreeSet, HashMap};
 use std::path::Path;
 use std::sync::{Arc, Mutex};
 
+/// Tensor shapes by name.
+pub type Shapes = HashMap<String, Vec<usize>>;
+
 /// A checkpoint's tensor shapes by name.
-pub fn shapes(file: &Path) -> Result<(Arc<MmapedSafetensors>, HashMap<String, Vec<usize>>)> {
+pub fn shapes(file: &Path) -> Result<(Arc<MmapedSafetensors>, Shapes)> {
     // SAFETY: the file is mapped read-only; this process never writes it, and the project's tools
     // replace checkpoints by rename, never in place.
-    let st = unsafe { MmapedSafetensors::new(file) }.map_err(|e| Error::Checkpoint { path: file.display().to_string(), problems: vec![e.to_string()] })?;
-    let shapes = st.tensors().into_iter().map(|(k, v)| (k, v.shape().to_vec())).collect();
+    let st = unsafe { MmapedSafetensors::new(file) }.map_err(|e| Error::Checkpoint {
+        path: file.display().to_string(),
+        problems: vec![e.to_string()],
+    })?;
+    let shapes = st
+        .tensors()
+        .into_iter()
+        .map(|(k, v)| (k, v.shape().to_vec()))
+        .collect();
     Ok((Arc::new(st), shapes))
 }
 
@@ -35,16 +45,28 @@ struct Checked {
 }
 
 impl SimpleBackend for Checked {
-    fn get(&self, s: Shape, name: &str, _h: Init, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+    fn get(
+        &self,
+        s: Shape,
+        name: &str,
+        _h: Init,
+        dtype: DType,
+        dev: &Device,
+    ) -> candle_core::Result<Tensor> {
         let mut r = self.report.lock().expect("report lock");
         r.requested.insert(name.to_owned());
         match self.st.get(name) {
             Err(_) => {
-                r.problems.push(format!("missing {name}: expected {:?}", s.dims()));
+                r.problems
+                    .push(format!("missing {name}: expected {:?}", s.dims()));
                 Tensor::zeros(s, dtype, dev)
             }
             Ok(view) if view.shape() != s.dims() => {
-                r.problems.push(format!("{name}: expected {:?}, found {:?}", s.dims(), view.shape()));
+                r.problems.push(format!(
+                    "{name}: expected {:?}, found {:?}",
+                    s.dims(),
+                    view.shape()
+                ));
                 Tensor::zeros(s, dtype, dev)
             }
             Ok(_) => self.st.load(name, dev)?.to_dtype(dtype),
@@ -72,7 +94,14 @@ pub fn load<M>(
     build: impl FnOnce(VarBuilder) -> Result<M>,
 ) -> Result<(M, usize)> {
     let report = Arc::new(Mutex::new(Report::default()));
-    let vb = VarBuilder::from_backend(Box::new(Checked { st: st.clone(), report: report.clone() }), dtype, Device::Cpu);
+    let vb = VarBuilder::from_backend(
+        Box::new(Checked {
+            st: st.clone(),
+            report: report.clone(),
+        }),
+        dtype,
+        Device::Cpu,
+    );
     let model = build(vb);
     let mut r = report.lock().expect("report lock");
     let mut skipped = 0;
@@ -81,7 +110,8 @@ pub fn load<M>(
             continue;
         }
         if prefixes.iter().any(|p| name.starts_with(p)) {
-            r.problems.push(format!("unexpected {name}: found {:?}", view.shape()));
+            r.problems
+                .push(format!("unexpected {name}: found {:?}", view.shape()));
         } else {
             skipped += 1;
         }
@@ -89,7 +119,10 @@ pub fn load<M>(
     let model = model?;
     if !r.problems.is_empty() {
         r.problems.sort();
-        return Err(Error::Checkpoint { path: file.display().to_string(), problems: std::mem::take(&mut r.problems) });
+        return Err(Error::Checkpoint {
+            path: file.display().to_string(),
+            problems: std::mem::take(&mut r.problems),
+        });
     }
     Ok((model, skipped))
 }

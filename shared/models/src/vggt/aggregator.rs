@@ -9,7 +9,7 @@ use super::Config;
 use crate::block::{Block, Rope2d};
 use crate::dinov2::{self, DinoV2, PATCH};
 use crate::{Error, Result};
-use candle_core::{Tensor, D};
+use candle_core::{D, Tensor};
 use candle_nn::{Init, VarBuilder};
 use std::collections::BTreeMap;
 
@@ -42,9 +42,14 @@ impl Aggregator {
     /// Builds the aggregator; `vb` at `aggregator`.
     pub fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
         let c = cfg.embed_dim;
-        let tiny = Init::Randn { mean: 0.0, stdev: 1e-6 };
+        let tiny = Init::Randn {
+            mean: 0.0,
+            stdev: 1e-6,
+        };
         let blocks = |kind: &str| -> candle_core::Result<Vec<Block>> {
-            (0..cfg.depth).map(|i| Block::new(c, cfg.num_heads, 4.0, true, 1e-5, 0.01, vb.pp(kind).pp(i))).collect()
+            (0..cfg.depth)
+                .map(|i| Block::new(c, cfg.num_heads, 4.0, true, 1e-5, 0.01, vb.pp(kind).pp(i)))
+                .collect()
         };
         Ok(Self {
             patch_embed: DinoV2::new(&cfg.dino, vb.pp("patch_embed"))?,
@@ -70,7 +75,9 @@ impl Aggregator {
         }
         let c = self.embed_dim;
         let (gh, gw) = (h / PATCH, w / PATCH);
-        let dino = self.patch_embed.forward(&dinov2::imagenet_normalize(images)?)?; // [S, N, C]
+        let dino = self
+            .patch_embed
+            .forward(&dinov2::imagenet_normalize(images)?)?; // [S, N, C]
         // Frame 0 takes index 0 of the special tokens, every other frame index 1.
         let special = |t: &Tensor, n: usize| -> Result<Tensor> {
             let first = t.narrow(1, 0, 1)?.squeeze(1)?; // [1, n, C]
@@ -80,23 +87,41 @@ impl Aggregator {
             let rest = t.narrow(1, 1, 1)?.squeeze(1)?.broadcast_as((s - 1, n, c))?;
             Ok(Tensor::cat(&[&first, &rest.contiguous()?], 0)?)
         };
-        let mut x = Tensor::cat(&[&special(&self.camera_token, 1)?, &special(&self.register_token, NUM_REGISTERS)?, &dino], 1)?;
+        let mut x = Tensor::cat(
+            &[
+                &special(&self.camera_token, 1)?,
+                &special(&self.register_token, NUM_REGISTERS)?,
+                &dino,
+            ],
+            1,
+        )?;
         let p = x.dim(1)?;
         let positions = Rope2d::vggt_positions(PATCH_START_IDX, gh, gw);
         let rope = Rope2d::new(&positions, c / self.num_heads, 100.0, x.dtype(), x.device())?;
         let mut layers = BTreeMap::new();
         let last = keep.iter().max().copied();
-        for (i, (fb, gb)) in self.frame_blocks.iter().zip(&self.global_blocks).enumerate() {
+        for (i, (fb, gb)) in self
+            .frame_blocks
+            .iter()
+            .zip(&self.global_blocks)
+            .enumerate()
+        {
             if last.is_none_or(|l| i > l) {
                 break; // nothing later is needed
             }
             let frame = fb.forward(&x, Some(&rope))?;
-            let global = gb.forward(&frame.reshape((1, s * p, c))?, Some(&rope))?.reshape((s, p, c))?;
+            let global = gb
+                .forward(&frame.reshape((1, s * p, c))?, Some(&rope))?
+                .reshape((s, p, c))?;
             if keep.contains(&i) {
                 layers.insert(i, Tensor::cat(&[&frame, &global], D::Minus1)?);
             }
             x = global;
         }
-        Ok(AggregatorOutput { layers, dino_patch_tokens: dino, grid: (gh, gw) })
+        Ok(AggregatorOutput {
+            layers,
+            dino_patch_tokens: dino,
+            grid: (gh, gw),
+        })
     }
 }

@@ -20,7 +20,11 @@ use r3dp_nn::ops::LayerNorm;
 
 fn conv_w(c_out: usize, c_in: usize, k: usize, vb: &VarBuilder) -> candle_core::Result<Tensor> {
     let b = 1.0 / ((c_in * k * k) as f64).sqrt();
-    vb.get_with_hints((c_out, c_in, k, k), "weight", Init::Uniform { lo: -b, up: b })
+    vb.get_with_hints(
+        (c_out, c_in, k, k),
+        "weight",
+        Init::Uniform { lo: -b, up: b },
+    )
 }
 
 fn bias(c: usize, fan_in: usize, vb: &VarBuilder) -> candle_core::Result<Tensor> {
@@ -37,10 +41,22 @@ struct Conv {
 }
 
 impl Conv {
-    fn new(c_in: usize, c_out: usize, k: usize, padding: usize, stride: usize, with_bias: bool, vb: VarBuilder) -> candle_core::Result<Self> {
+    fn new(
+        c_in: usize,
+        c_out: usize,
+        k: usize,
+        padding: usize,
+        stride: usize,
+        with_bias: bool,
+        vb: VarBuilder,
+    ) -> candle_core::Result<Self> {
         Ok(Self {
             w: conv_w(c_out, c_in, k, &vb)?,
-            b: if with_bias { Some(bias(c_out, c_in * k * k, &vb)?) } else { None },
+            b: if with_bias {
+                Some(bias(c_out, c_in * k * k, &vb)?)
+            } else {
+                None
+            },
             padding,
             stride,
         })
@@ -60,7 +76,11 @@ impl Module for Conv {
 /// `resize_layers[k]`.
 enum Resize {
     /// ConvTranspose2d with kernel = stride = `factor`; weight `[in, out, k, k]`.
-    Up { w: Tensor, b: Tensor, factor: usize },
+    Up {
+        w: Tensor,
+        b: Tensor,
+        factor: usize,
+    },
     Identity,
     Down(Conv),
 }
@@ -68,7 +88,9 @@ enum Resize {
 impl Resize {
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         match self {
-            Resize::Up { w, b, factor } => x.conv_transpose2d(w, 0, 0, *factor, 1)?.broadcast_add(&b.reshape((1, (), 1, 1))?),
+            Resize::Up { w, b, factor } => x
+                .conv_transpose2d(w, 0, 0, *factor, 1)?
+                .broadcast_add(&b.reshape((1, (), 1, 1))?),
             Resize::Identity => Ok(x.clone()),
             Resize::Down(c) => c.forward(x),
         }
@@ -83,7 +105,10 @@ struct Rcu {
 
 impl Rcu {
     fn new(f: usize, vb: VarBuilder) -> candle_core::Result<Self> {
-        Ok(Self { conv1: Conv::new(f, f, 3, 1, 1, true, vb.pp("conv1"))?, conv2: Conv::new(f, f, 3, 1, 1, true, vb.pp("conv2"))? })
+        Ok(Self {
+            conv1: Conv::new(f, f, 3, 1, 1, true, vb.pp("conv1"))?,
+            conv2: Conv::new(f, f, 3, 1, 1, true, vb.pp("conv2"))?,
+        })
     }
 }
 
@@ -104,14 +129,23 @@ struct Fusion {
 impl Fusion {
     fn new(f: usize, residual: bool, vb: VarBuilder) -> candle_core::Result<Self> {
         Ok(Self {
-            rcu1: if residual { Some(Rcu::new(f, vb.pp("resConfUnit1"))?) } else { None },
+            rcu1: if residual {
+                Some(Rcu::new(f, vb.pp("resConfUnit1"))?)
+            } else {
+                None
+            },
             rcu2: Rcu::new(f, vb.pp("resConfUnit2"))?,
             out_conv: Conv::new(f, f, 1, 0, 1, true, vb.pp("out_conv"))?,
         })
     }
 
     /// `x` (+ `skip`), then resize to `size` (or ×2) and `out_conv`.
-    fn forward(&self, x: &Tensor, skip: Option<&Tensor>, size: Option<(usize, usize)>) -> Result<Tensor> {
+    fn forward(
+        &self,
+        x: &Tensor,
+        skip: Option<&Tensor>,
+        size: Option<(usize, usize)>,
+    ) -> Result<Tensor> {
         let mut out = x.clone();
         if let (Some(rcu1), Some(s)) = (&self.rcu1, skip) {
             out = (out + rcu1.forward(s)?)?;
@@ -119,14 +153,20 @@ impl Fusion {
         let out = self.rcu2.forward(&out)?;
         let (h, w) = out.dims4().map(|d| (d.2, d.3))?;
         let (th, tw) = size.unwrap_or((2 * h, 2 * w));
-        Ok(self.out_conv.forward(&bilinear_align_corners(&out, th, tw)?)?)
+        Ok(self
+            .out_conv
+            .forward(&bilinear_align_corners(&out, th, tw)?)?)
     }
 }
 
 /// `(n_out × n_in)` weights of bilinear interpolation with `align_corners = True`.
 fn bilinear_matrix(n_in: usize, n_out: usize) -> Vec<f64> {
     let mut m = vec![0.0; n_out * n_in];
-    let scale = if n_out > 1 { (n_in as f64 - 1.0) / (n_out as f64 - 1.0) } else { 0.0 };
+    let scale = if n_out > 1 {
+        (n_in as f64 - 1.0) / (n_out as f64 - 1.0)
+    } else {
+        0.0
+    };
     for i in 0..n_out {
         let src = scale * i as f64;
         let i0 = (src.floor() as usize).min(n_in - 1);
@@ -146,7 +186,10 @@ pub fn bilinear_align_corners(x: &Tensor, th: usize, tw: usize) -> Result<Tensor
     }
     let (dt, dev) = (x.dtype(), x.device());
     let ah = Tensor::from_vec(bilinear_matrix(h, th), (th, h), dev)?.to_dtype(dt)?;
-    let awt = Tensor::from_vec(bilinear_matrix(w, tw), (tw, w), dev)?.to_dtype(dt)?.t()?.contiguous()?;
+    let awt = Tensor::from_vec(bilinear_matrix(w, tw), (tw, w), dev)?
+        .to_dtype(dt)?
+        .t()?
+        .contiguous()?;
     let rows = x.reshape((b * c, h, w))?.broadcast_matmul(&awt)?; // (bc, h, tw)
     let out = ah.broadcast_matmul(&rows.contiguous()?)?; // (bc, th, tw)
     Ok(out.reshape((b, c, th, tw))?)
@@ -154,17 +197,37 @@ pub fn bilinear_align_corners(x: &Tensor, th: usize, tw: usize) -> Result<Tensor
 
 /// The sin/cos UV embedding `(c, h, w)` of `_apply_pos_embed` (ratio 0.1 applied), for an image of
 /// aspect `aspect = W/H`.
-fn uv_pos_embed(c: usize, h: usize, w: usize, aspect: f64, dt: candle_core::DType, dev: &candle_core::Device) -> Result<Tensor> {
+fn uv_pos_embed(
+    c: usize,
+    h: usize,
+    w: usize,
+    aspect: f64,
+    dt: candle_core::DType,
+    dev: &candle_core::Device,
+) -> Result<Tensor> {
     let diag = (aspect * aspect + 1.0).sqrt();
     let (sx, sy) = (aspect / diag, 1.0 / diag);
     let lin = |n: usize, span: f64| -> Vec<f32> {
-        let (lo, hi) = (-span * (n as f64 - 1.0) / n as f64, span * (n as f64 - 1.0) / n as f64);
-        (0..n).map(|i| if n > 1 { (lo + (hi - lo) * i as f64 / (n as f64 - 1.0)) as f32 } else { lo as f32 }).collect()
+        let (lo, hi) = (
+            -span * (n as f64 - 1.0) / n as f64,
+            span * (n as f64 - 1.0) / n as f64,
+        );
+        (0..n)
+            .map(|i| {
+                if n > 1 {
+                    (lo + (hi - lo) * i as f64 / (n as f64 - 1.0)) as f32
+                } else {
+                    lo as f32
+                }
+            })
+            .collect()
     };
     let (xs, ys) = (lin(w, sx), lin(h, sy));
     let half = c / 2; // channels per coordinate
     let q = half / 2; // frequencies
-    let omega: Vec<f64> = (0..q).map(|k| 1.0 / 100f64.powf(k as f64 / (half as f64 / 2.0))).collect();
+    let omega: Vec<f64> = (0..q)
+        .map(|k| 1.0 / 100f64.powf(k as f64 / (half as f64 / 2.0)))
+        .collect();
     let mut emb = vec![0.0f32; c * h * w];
     for y in 0..h {
         for x in 0..w {
@@ -200,21 +263,46 @@ impl DptHead {
         let dim_in = 2 * cfg.embed_dim;
         let oc = cfg.dpt_out_channels;
         let f = cfg.dpt_features;
-        let projects = (0..4).map(|k| Conv::new(dim_in, oc[k], 1, 0, 1, true, vb.pp("projects").pp(k))).collect::<candle_core::Result<Vec<_>>>()?;
+        let projects = (0..4)
+            .map(|k| Conv::new(dim_in, oc[k], 1, 0, 1, true, vb.pp("projects").pp(k)))
+            .collect::<candle_core::Result<Vec<_>>>()?;
         let rl = vb.pp("resize_layers");
         let up = |k: usize, factor: usize| -> candle_core::Result<Resize> {
             let v = rl.pp(k);
             let bnd = 1.0 / ((oc[k] * factor * factor) as f64).sqrt();
             Ok(Resize::Up {
-                w: v.get_with_hints((oc[k], oc[k], factor, factor), "weight", Init::Uniform { lo: -bnd, up: bnd })?,
+                w: v.get_with_hints(
+                    (oc[k], oc[k], factor, factor),
+                    "weight",
+                    Init::Uniform { lo: -bnd, up: bnd },
+                )?,
                 b: v.get_with_hints(oc[k], "bias", Init::Uniform { lo: -bnd, up: bnd })?,
                 factor,
             })
         };
-        let resize = vec![up(0, 4)?, up(1, 2)?, Resize::Identity, Resize::Down(Conv::new(oc[3], oc[3], 3, 1, 2, true, rl.pp(3))?)];
+        let resize = vec![
+            up(0, 4)?,
+            up(1, 2)?,
+            Resize::Identity,
+            Resize::Down(Conv::new(oc[3], oc[3], 3, 1, 2, true, rl.pp(3))?),
+        ];
         let sc = vb.pp("scratch");
-        let layer_rn = (0..4).map(|k| Conv::new(oc[k], f, 3, 1, 1, false, sc.pp(format!("layer{}_rn", k + 1)))).collect::<candle_core::Result<Vec<_>>>()?;
-        let refine = (1..=4).map(|k| Fusion::new(f, k != 4, sc.pp(format!("refinenet{k}")))).collect::<candle_core::Result<Vec<_>>>()?;
+        let layer_rn = (0..4)
+            .map(|k| {
+                Conv::new(
+                    oc[k],
+                    f,
+                    3,
+                    1,
+                    1,
+                    false,
+                    sc.pp(format!("layer{}_rn", k + 1)),
+                )
+            })
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        let refine = (1..=4)
+            .map(|k| Fusion::new(f, k != 4, sc.pp(format!("refinenet{k}"))))
+            .collect::<candle_core::Result<Vec<_>>>()?;
         let half = f / 2;
         Ok(Self {
             norm: LayerNorm::new(dim_in, 1e-5, vb.pp("norm"))?,
@@ -230,16 +318,28 @@ impl DptHead {
     }
 
     /// Depth `[S, H, W]` and confidence `[S, H, W]` for an `h × w` input.
-    pub fn forward(&self, tokens: &AggregatorOutput, h: usize, w: usize) -> Result<(Tensor, Tensor)> {
+    pub fn forward(
+        &self,
+        tokens: &AggregatorOutput,
+        h: usize,
+        w: usize,
+    ) -> Result<(Tensor, Tensor)> {
         let (gh, gw) = tokens.grid;
         let aspect = w as f64 / h as f64;
         let mut levels = Vec::with_capacity(4);
         for (k, &tap) in self.taps.iter().enumerate() {
             let Some(t) = tokens.layers.get(&tap) else {
-                return Err(Error::Config { model: "vggt dpt_head", field: "taps", value: tap.to_string(), expected: "a layer the aggregator kept".into() });
+                return Err(Error::Config {
+                    model: "vggt dpt_head",
+                    field: "taps",
+                    value: tap.to_string(),
+                    expected: "a layer the aggregator kept".into(),
+                });
             };
             let (s, p, c) = t.dims3()?;
-            let x = self.norm.forward(&t.narrow(1, PATCH_START_IDX, p - PATCH_START_IDX)?)?;
+            let x = self
+                .norm
+                .forward(&t.narrow(1, PATCH_START_IDX, p - PATCH_START_IDX)?)?;
             let x = x.transpose(1, 2)?.reshape((s, c, gh, gw))?;
             let x = self.projects[k].forward(&x)?;
             let (_, ck, hh, ww) = x.dims4()?;
@@ -255,8 +355,17 @@ impl DptHead {
         let out = self.output_conv1.forward(&out)?;
         let out = bilinear_align_corners(&out, gh * PATCH, gw * PATCH)?;
         let (_, c1, _, _) = out.dims4()?;
-        let out = out.broadcast_add(&uv_pos_embed(c1, gh * PATCH, gw * PATCH, aspect, out.dtype(), out.device())?)?;
-        let out = self.output_conv2b.forward(&self.output_conv2a.forward(&out)?.relu()?)?; // [S, 2, H, W]
+        let out = out.broadcast_add(&uv_pos_embed(
+            c1,
+            gh * PATCH,
+            gw * PATCH,
+            aspect,
+            out.dtype(),
+            out.device(),
+        )?)?;
+        let out = self
+            .output_conv2b
+            .forward(&self.output_conv2a.forward(&out)?.relu()?)?; // [S, 2, H, W]
         let depth = out.narrow(1, 0, 1)?.squeeze(1)?.exp()?;
         let conf = (out.narrow(1, 1, 1)?.squeeze(1)?.exp()? + 1.0)?;
         Ok((depth, conf))

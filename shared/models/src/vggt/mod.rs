@@ -94,7 +94,11 @@ impl Config {
                 expected: format!("at least {} dimensions", i + 1),
             })
         };
-        let count = |prefix: &str| (0..).take_while(|i| shapes.contains_key(&format!("{prefix}.{i}.norm1.weight"))).count();
+        let count = |prefix: &str| {
+            (0..)
+                .take_while(|i| shapes.contains_key(&format!("{prefix}.{i}.norm1.weight")))
+                .count()
+        };
         let embed_dim = dim("aggregator.camera_token", 3)?;
         let depth = count("aggregator.frame_blocks");
         let head_dim = dim("aggregator.frame_blocks.0.attn.q_norm.weight", 0)?;
@@ -108,13 +112,22 @@ impl Config {
             1536 => 24,
             d => d / 64,
         };
-        let regs = shapes.get("aggregator.patch_embed.register_tokens").map_or(0, |s| s[1]);
-        if native_grid * native_grid != n0 || head_dim == 0 || embed_dim % head_dim != 0 || depth == 0 {
+        let regs = shapes
+            .get("aggregator.patch_embed.register_tokens")
+            .map_or(0, |s| s[1]);
+        if native_grid * native_grid != n0
+            || head_dim == 0
+            || embed_dim % head_dim != 0
+            || depth == 0
+        {
             return Err(Error::Config {
                 model: "vggt",
                 field: "checkpoint",
-                value: format!("pos_embed tokens {n0}, q_norm width {head_dim}, width {embed_dim}, {depth} layers"),
-                expected: "a square positional grid, heads dividing the width, at least one layer".into(),
+                value: format!(
+                    "pos_embed tokens {n0}, q_norm width {head_dim}, width {embed_dim}, {depth} layers"
+                ),
+                expected: "a square positional grid, heads dividing the width, at least one layer"
+                    .into(),
             });
         }
         let oc = |k: usize| dim(&format!("depth_head.projects.{k}.weight"), 0);
@@ -146,7 +159,10 @@ impl Config {
                 model: "vggt",
                 field: "dpt_taps",
                 value: format!("{:?}", self.dpt_taps),
-                expected: format!("layer indices below the model's {} layers (tap {t} is out of range)", self.depth),
+                expected: format!(
+                    "layer indices below the model's {} layers (tap {t} is out of range)",
+                    self.depth
+                ),
             });
         }
         if self.dino.embed_dim != self.embed_dim {
@@ -205,7 +221,11 @@ impl Vggt {
         let tokens = self.aggregator.forward(images, &layers)?;
         let (_, _, h, w) = images.dims4()?;
         let (depth, depth_conf) = self.depth_head.forward(&tokens, h, w)?;
-        Ok(VggtOutput { tokens, depth, depth_conf })
+        Ok(VggtOutput {
+            tokens,
+            depth,
+            depth_conf,
+        })
     }
 }
 
@@ -221,7 +241,15 @@ mod tests {
             embed_dim: 64,
             depth: 3,
             num_heads: 2,
-            dino: dinov2::Config { embed_dim: 64, depth: 1, num_heads: 1, num_register_tokens: 4, native_grid: 4, interpolation: dinov2::Interpolation::Antialias, ls_init: 1.0 },
+            dino: dinov2::Config {
+                embed_dim: 64,
+                depth: 1,
+                num_heads: 1,
+                num_register_tokens: 4,
+                native_grid: 4,
+                interpolation: dinov2::Interpolation::Antialias,
+                ls_init: 1.0,
+            },
             dpt_features: 16,
             dpt_out_channels: [8, 16, 32, 32],
             dpt_taps: [0, 1, 2, 2],
@@ -248,14 +276,27 @@ mod tests {
         let (st, shapes) = checkpoint::shapes(&path).unwrap();
         let cfg = Config::from_shapes(&shapes, tiny().dpt_taps).unwrap();
         assert_eq!(cfg, tiny());
-        let (model, skipped) = checkpoint::load(&path, st, &["aggregator.", "depth_head."], &[], DType::F32, |vb| Vggt::new(&cfg, vb)).unwrap();
+        let (model, skipped) = checkpoint::load(
+            &path,
+            st,
+            &["aggregator.", "depth_head."],
+            &[],
+            DType::F32,
+            |vb| Vggt::new(&cfg, vb),
+        )
+        .unwrap();
         assert_eq!(skipped, 0);
         let images = Tensor::full(0.5f32, (2, 3, 28, 42), &Device::Cpu).unwrap();
         let out = model.forward(&images, &[0, 1, 2]).unwrap();
         assert_eq!(out.tokens.layers[&2].dims(), &[2, 5 + 6, 128]);
         assert_eq!(out.tokens.dino_patch_tokens.dims(), &[2, 6, 64]);
         assert_eq!(out.depth.dims(), &[2, 28, 42]);
-        let min_conf = out.depth_conf.min_all().unwrap().to_scalar::<f32>().unwrap();
+        let min_conf = out
+            .depth_conf
+            .min_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
         assert!(min_conf >= 1.0);
         std::fs::remove_dir_all(dir).unwrap();
     }
@@ -266,19 +307,41 @@ mod tests {
         let path = write_checkpoint(&tiny(), &dir);
         let mut t = candle_core::safetensors::load(&path, &Device::Cpu).unwrap();
         t.remove("depth_head.scratch.output_conv1.bias");
-        t.insert("aggregator.bogus".into(), Tensor::zeros(3, DType::F32, &Device::Cpu).unwrap());
-        t.insert("aggregator.frame_blocks.0.ls1.gamma".into(), Tensor::zeros(63, DType::F32, &Device::Cpu).unwrap());
-        t.insert("camera_head.trunk.0.norm1.weight".into(), Tensor::zeros(4, DType::F32, &Device::Cpu).unwrap());
+        t.insert(
+            "aggregator.bogus".into(),
+            Tensor::zeros(3, DType::F32, &Device::Cpu).unwrap(),
+        );
+        t.insert(
+            "aggregator.frame_blocks.0.ls1.gamma".into(),
+            Tensor::zeros(63, DType::F32, &Device::Cpu).unwrap(),
+        );
+        t.insert(
+            "camera_head.trunk.0.norm1.weight".into(),
+            Tensor::zeros(4, DType::F32, &Device::Cpu).unwrap(),
+        );
         let bad = dir.join("bad.safetensors");
         candle_core::safetensors::save(&t, &bad).unwrap();
         let (st, _) = checkpoint::shapes(&bad).unwrap();
-        let e = match checkpoint::load(&bad, st, &["aggregator.", "depth_head."], &[], DType::F32, |vb| Vggt::new(&tiny(), vb)) {
+        let e = match checkpoint::load(
+            &bad,
+            st,
+            &["aggregator.", "depth_head."],
+            &[],
+            DType::F32,
+            |vb| Vggt::new(&tiny(), vb),
+        ) {
             Err(e) => e.to_string(),
             Ok(_) => panic!("a broken checkpoint loaded"),
         };
-        assert!(e.contains("missing depth_head.scratch.output_conv1.bias: expected [8]"), "{e}");
+        assert!(
+            e.contains("missing depth_head.scratch.output_conv1.bias: expected [8]"),
+            "{e}"
+        );
         assert!(e.contains("unexpected aggregator.bogus: found [3]"), "{e}");
-        assert!(e.contains("aggregator.frame_blocks.0.ls1.gamma: expected [64], found [63]"), "{e}");
+        assert!(
+            e.contains("aggregator.frame_blocks.0.ls1.gamma: expected [64], found [63]"),
+            "{e}"
+        );
         assert!(!e.contains("camera_head"), "{e}");
         std::fs::remove_dir_all(dir).unwrap();
     }
@@ -287,10 +350,32 @@ mod tests {
     struct FormulaWeights;
 
     impl candle_nn::var_builder::SimpleBackend for FormulaWeights {
-        fn get(&self, s: candle_core::Shape, name: &str, _: candle_nn::Init, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+        fn get(
+            &self,
+            s: candle_core::Shape,
+            name: &str,
+            _: candle_nn::Init,
+            dtype: DType,
+            dev: &Device,
+        ) -> candle_core::Result<Tensor> {
             let phase = (name.bytes().map(u64::from).sum::<u64>() % 1000) as f64 / 100.0;
-            let big = ["aggregator.camera_token", "aggregator.register_token", "aggregator.patch_embed.cls_token", "aggregator.patch_embed.register_tokens", "aggregator.patch_embed.pos_embed"];
-            let (offset, amp) = if ["norm.weight", "norm1.weight", "norm2.weight", "q_norm.weight", "k_norm.weight"].iter().any(|e| name.ends_with(e)) {
+            let big = [
+                "aggregator.camera_token",
+                "aggregator.register_token",
+                "aggregator.patch_embed.cls_token",
+                "aggregator.patch_embed.register_tokens",
+                "aggregator.patch_embed.pos_embed",
+            ];
+            let (offset, amp) = if [
+                "norm.weight",
+                "norm1.weight",
+                "norm2.weight",
+                "q_norm.weight",
+                "k_norm.weight",
+            ]
+            .iter()
+            .any(|e| name.ends_with(e))
+            {
                 (1.0, 0.05)
             } else if name.ends_with(".gamma") {
                 (0.1, 0.05)
@@ -299,7 +384,9 @@ mod tests {
             } else {
                 (0.0, 0.05)
             };
-            let v: Vec<f32> = (0..s.elem_count()).map(|i| (offset + amp * (phase + 0.7 * i as f64).sin()) as f32).collect();
+            let v: Vec<f32> = (0..s.elem_count())
+                .map(|i| (offset + amp * (phase + 0.7 * i as f64).sin()) as f32)
+                .collect();
             Tensor::from_vec(v, s, dev)?.to_dtype(dtype)
         }
         fn get_unchecked(&self, name: &str, _: DType, _: &Device) -> candle_core::Result<Tensor> {
@@ -315,7 +402,10 @@ mod tests {
             embed_dim: 384,
             depth: 2,
             num_heads: 6,
-            dino: dinov2::Config { depth: 2, ..dinov2::Config::vit_small_reg4() },
+            dino: dinov2::Config {
+                depth: 2,
+                ..dinov2::Config::vit_small_reg4()
+            },
             dpt_features: 32,
             dpt_out_channels: [16, 32, 64, 64],
             dpt_taps: [0, 0, 1, 1],
@@ -324,41 +414,90 @@ mod tests {
 
     #[test]
     fn matches_the_official_pytorch_vggt_on_non_square_inputs() {
-        let path = format!("{}/../../tests/data/vggt_tiny_reference.safetensors", env!("CARGO_MANIFEST_DIR"));
-        let f = candle_core::safetensors::load(&path, &Device::Cpu).unwrap_or_else(|e| panic!("{path}: {e}"));
+        let path = format!(
+            "{}/../../tests/data/vggt_tiny_reference.safetensors",
+            env!("CARGO_MANIFEST_DIR")
+        );
+        let f = candle_core::safetensors::load(&path, &Device::Cpu)
+            .unwrap_or_else(|e| panic!("{path}: {e}"));
         let vb = VarBuilder::from_backend(Box::new(FormulaWeights), DType::F32, Device::Cpu);
         let model = Vggt::new(&reference_config(), vb).unwrap();
-        for (tag, h, w) in [("s28x42", 28, 42), ("s126x224", 126, 224), ("s168x308", 168, 308)] {
+        for (tag, h, w) in [
+            ("s28x42", 28, 42),
+            ("s126x224", 126, 224),
+            ("s168x308", 168, 308),
+        ] {
             let n = 2 * 3 * h * w;
-            let img: Vec<f32> = (0..n).map(|i| (0.5 + 0.45 * (0.013 * i as f64 + 0.3).sin()) as f32).collect();
+            let img: Vec<f32> = (0..n)
+                .map(|i| (0.5 + 0.45 * (0.013 * i as f64 + 0.3).sin()) as f32)
+                .collect();
             let images = Tensor::from_vec(img, (2, 3, h, w), &Device::Cpu).unwrap();
             let out = model.forward(&images, &[0, 1]).unwrap();
-            let stride = f.get(&format!("{tag}.stride")).map_or(1, |t| t.to_vec1::<f32>().unwrap()[0] as usize);
-            let sub = |t: &Tensor| -> Vec<f32> { t.flatten_all().unwrap().to_vec1::<f32>().unwrap().into_iter().step_by(stride).collect() };
+            let stride = f
+                .get(&format!("{tag}.stride"))
+                .map_or(1, |t| t.to_vec1::<f32>().unwrap()[0] as usize);
+            let sub = |t: &Tensor| -> Vec<f32> {
+                t.flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap()
+                    .into_iter()
+                    .step_by(stride)
+                    .collect()
+            };
             // The reference stores the larger sizes already subsampled (`flat[::stride]`).
-            let refv = |k: &str| -> Vec<f32> { f[&format!("{tag}.{k}")].flatten_all().unwrap().to_vec1::<f32>().unwrap() };
-            let ln = |v: Vec<f32>, off: f32| -> Vec<f32> { v.into_iter().map(|x| (x - off).ln()).collect() };
+            let refv = |k: &str| -> Vec<f32> {
+                f[&format!("{tag}.{k}")]
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap()
+            };
+            let ln = |v: Vec<f32>, off: f32| -> Vec<f32> {
+                v.into_iter().map(|x| (x - off).ln()).collect()
+            };
             let checks: [(&str, Vec<f32>, Vec<f32>); 5] = [
                 ("layer.0", sub(&out.tokens.layers[&0]), refv("layer.0")),
                 ("layer.1", sub(&out.tokens.layers[&1]), refv("layer.1")),
-                ("dino_patch_tokens", sub(&out.tokens.dino_patch_tokens), refv("dino_patch_tokens")),
+                (
+                    "dino_patch_tokens",
+                    sub(&out.tokens.dino_patch_tokens),
+                    refv("dino_patch_tokens"),
+                ),
                 // depth and confidence hardly vary with these weights: compare their logarithms.
                 ("ln depth", ln(sub(&out.depth), 0.0), ln(refv("depth"), 0.0)),
-                ("ln(conf - 1)", ln(sub(&out.depth_conf), 1.0), ln(refv("depth_conf"), 1.0)),
+                (
+                    "ln(conf - 1)",
+                    ln(sub(&out.depth_conf), 1.0),
+                    ln(refv("depth_conf"), 1.0),
+                ),
             ];
             for (name, ours, theirs) in checks {
                 assert_eq!(ours.len(), theirs.len(), "{tag} {name}: element count");
                 let max_ref = theirs.iter().fold(0f32, |m, v| m.max(v.abs()));
-                let max_d = ours.iter().zip(&theirs).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
-                eprintln!("{tag} {name}: max |Δ| / max |ref| = {:.2e}", max_d / max_ref);
-                assert!(max_d / max_ref <= 1e-4, "{tag} {name}: max |Δ| / max |ref| = {}", max_d / max_ref);
+                let max_d = ours
+                    .iter()
+                    .zip(&theirs)
+                    .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+                eprintln!(
+                    "{tag} {name}: max |Δ| / max |ref| = {:.2e}",
+                    max_d / max_ref
+                );
+                assert!(
+                    max_d / max_ref <= 1e-4,
+                    "{tag} {name}: max |Δ| / max |ref| = {}",
+                    max_d / max_ref
+                );
             }
         }
     }
 
     #[test]
     fn taps_beyond_the_model_are_rejected() {
-        let cfg = Config { dpt_taps: [0, 1, 2, 3], ..tiny() };
+        let cfg = Config {
+            dpt_taps: [0, 1, 2, 3],
+            ..tiny()
+        };
         let e = cfg.validate().unwrap_err().to_string();
         assert!(e.contains("tap 3 is out of range"), "{e}");
     }

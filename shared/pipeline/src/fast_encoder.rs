@@ -1,0 +1,148 @@
+//! The fast encoder: TFPNet on every frame. It keeps the previous feature; when an S3DF newer than the
+//! one it last used is available (key frame `i0`), it rebases, `F_i = G(S3DF_i0, I_i)`, otherwise
+//! `F_i = G(F_{i−1}, I_i)`. Realtime mode never waits for the slow encoder; lockstep waits for each key
+//! frame's S3DF; naive mode forwards VGGT's feature of every frame as is (no TFPNet). Every frame
+//! yields one R3DF (source id, key-frame id; the gap is `source − key`); none is dropped silently —
+//! queue overflow is counted.
+
+use crate::config::{Mode, PipelineArgs};
+use crate::stage::{self, Latency};
+use anyhow::Result;
+use candle_core::{DType, Device, Tensor};
+use r3dp_schemas::{FrameHeader, NO_FRAME, Stage, Stream, TensorHeader, TensorKind, clock};
+use r3dp_transport::{PortOptions, ReadMode, Received, Subscriber, Transport, shutdown};
+use std::time::Duration;
+
+/// Waits (lockstep, naive) for the S3DF of key frame `id`, discarding older ones.
+fn wait_s3df(
+    s3df: &mut Subscriber<TensorHeader>,
+    id: u64,
+) -> Result<Option<Received<TensorHeader>>> {
+    while !shutdown::requested() {
+        if let Some(s) = s3df.wait_next(Duration::from_millis(100))? {
+            if s.header().source_frame_id == id {
+                return Ok(Some(s));
+            }
+            if s.header().source_frame_id > id {
+                anyhow::bail!(
+                    "S3DF of frame {} arrived while waiting for key frame {id}: the schedules disagree (same --tau and --mode everywhere?)",
+                    s.header().source_frame_id
+                );
+            }
+        }
+    }
+    Ok(None)
+}
+
+/// Runs until SIGTERM.
+pub fn run(c: PipelineArgs) -> Result<()> {
+    c.validate()?;
+    let model = if c.mode == Mode::Naive {
+        None
+    } else {
+        Some(stage::tfpnet(&c)?)
+    };
+    let (d, taps) = stage::feature_shape();
+    let tp = Transport::new(&c.ns()?, "fast-encoder")?;
+    let mut frames = tp.subscriber::<FrameHeader>(
+        Stream::Frames,
+        ReadMode::Queue,
+        PortOptions::default().delivery(c.delivery(Stream::Frames)),
+    )?;
+    let (s3df_delivery, s3df_mode) = match c.mode {
+        Mode::Realtime => (Stream::S3df.realtime_delivery(), ReadMode::Latest),
+        _ => (c.delivery(Stream::S3df), ReadMode::Queue),
+    };
+    let mut s3df = tp.subscriber::<TensorHeader>(
+        Stream::S3df,
+        s3df_mode,
+        PortOptions::default().delivery(s3df_delivery),
+    )?;
+    let mut out = tp.publisher::<TensorHeader>(
+        Stream::R3df,
+        PortOptions::new(stage::feature_bytes(&c)).delivery(c.delivery(Stream::R3df)),
+    )?;
+    println!("ready");
+    let mut lat = Latency::new("fast_encoder");
+    let n = (c.height as usize / 14) * (c.width as usize / 14);
+    let mut prev = Tensor::zeros(
+        (taps.len(), c.views as usize, n, d),
+        DType::F32,
+        &Device::Cpu,
+    )?;
+    let (mut key, mut rejected, mut rebases, mut expected) = (NO_FRAME, 0u64, 0u64, None::<u64>);
+    while !shutdown::requested() {
+        let Some(f) = frames.wait_next(Duration::from_millis(100))? else {
+            continue;
+        };
+        let h = *f.header();
+        if let Some(e) = expected
+            && h.frame_id > e
+        {
+            tracing::warn!(
+                missing = h.frame_id - e,
+                "camera frames dropped before the fast encoder (queue overflow)"
+            );
+        }
+        expected = Some(h.frame_id + 1);
+        if let Err(e) = stage::check_frame(&c, &h) {
+            rejected += 1;
+            tracing::error!(error = %e, rejected, "rejected frame");
+            continue;
+        }
+        lat.received(&h);
+        let t0 = clock::monotonic_ns();
+        let images = stage::images(&h, f.payload())?;
+        drop(f);
+        // Rebase on a newer S3DF.
+        let fresh = match c.mode {
+            Mode::Realtime => s3df.try_next()?,
+            Mode::Lockstep if h.frame_id % c.key_period() == 0 => wait_s3df(&mut s3df, h.frame_id)?,
+            Mode::Naive => wait_s3df(&mut s3df, h.frame_id)?,
+            Mode::Lockstep => None,
+        };
+        if let Some(s) = fresh
+            && (key == NO_FRAME || s.header().source_frame_id > key)
+        {
+            key = s.header().source_frame_id;
+            prev = stage::read_tensor(&s)?;
+            rebases += 1;
+            tracing::debug!(
+                frame = h.frame_id,
+                key,
+                gap = h.frame_id.saturating_sub(key),
+                "rebased on S3DF"
+            );
+        }
+        if shutdown::requested() {
+            break;
+        }
+        let feat = match &model {
+            Some(m) => m.forward(&prev, &images)?,
+            None => prev.clone(),
+        };
+        prev = feat.clone();
+        let mut th = TensorHeader {
+            kind: TensorKind::R3df as u32,
+            source_frame_id: h.frame_id,
+            keyframe_id: key,
+            t_capture_ns: h.t_capture_ns,
+            ..Default::default()
+        };
+        th.set_taps(&taps);
+        th.stage_done_ns[Stage::Camera as usize] = h.meta.t_send_ns;
+        let now = lat.done(t0, h.t_capture_ns);
+        stage::stamp(&mut th, Stage::FastEncoder, now);
+        if key != NO_FRAME {
+            lat.hist
+                .record_ns("fast_encoder.gap_frames", h.frame_id - key + 1);
+        }
+        stage::send_tensor(&mut out, th, &feat)?;
+    }
+    lat.finish(&c)?;
+    println!(
+        "rebased {rebases} times; rejected {rejected}; frames dropped {}",
+        frames.stats().dropped
+    );
+    Ok(())
+}

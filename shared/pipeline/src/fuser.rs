@@ -1,0 +1,136 @@
+//! The fuser: ResNet-18-GN 2-D tokens + MVFF (PRoPE from each view's `K`, `T_cw`) on the R3DF of each
+//! frame; publishes the fused embedding with the frame's proprio appended — the policy's global
+//! condition, `(1, embedding + proprio)`.
+
+use crate::config::PipelineArgs;
+use crate::stage::{self, Latency};
+use anyhow::Result;
+use candle_core::{Device, Tensor};
+use r3dp_models::prope::Cameras;
+use r3dp_schemas::{FrameHeader, Stage, Stream, TensorHeader, TensorKind, clock};
+use r3dp_transport::{PortOptions, ReadMode, Transport, shutdown};
+use std::collections::BTreeMap;
+use std::time::Duration;
+
+/// How many frames to hold while their R3DF is on its way.
+const PENDING: usize = 64;
+
+/// Runs until SIGTERM.
+pub fn run(c: PipelineArgs) -> Result<()> {
+    c.validate()?;
+    let enc = stage::encoder(&c)?;
+    let prope = enc.prope_for(c.height as usize, c.width as usize)?;
+    let tp = Transport::new(&c.ns()?, "fuser")?;
+    let mut frames = tp.subscriber::<FrameHeader>(
+        Stream::Frames,
+        ReadMode::Queue,
+        PortOptions::default().delivery(c.delivery(Stream::Frames)),
+    )?;
+    let mut r3df = tp.subscriber::<TensorHeader>(
+        Stream::R3df,
+        ReadMode::Queue,
+        PortOptions::default().delivery(c.delivery(Stream::R3df)),
+    )?;
+    let cond_len = enc.embedding_dim() + c.proprio_dim as usize;
+    let mut out = tp.publisher::<TensorHeader>(
+        Stream::Fused,
+        PortOptions::new(cond_len * 4).delivery(c.delivery(Stream::Fused)),
+    )?;
+    println!("ready");
+    let mut lat = Latency::new("fuser");
+    // frame id → (images, proprio, cameras)
+    let mut pending: BTreeMap<u64, (Tensor, Vec<f32>, Cameras)> = BTreeMap::new();
+    let (mut unmatched, mut rejected) = (0u64, 0u64);
+    while !shutdown::requested() {
+        while let Some(f) = frames.try_next()? {
+            let h = *f.header();
+            if let Err(e) = stage::check_frame(&c, &h) {
+                rejected += 1;
+                tracing::error!(error = %e, rejected, "rejected frame");
+                continue;
+            }
+            let cams = Cameras::new(
+                &[stage::cameras(&h)],
+                c.width as usize,
+                c.height as usize,
+                candle_core::DType::F32,
+                &Device::Cpu,
+            )?;
+            pending.insert(
+                h.frame_id,
+                (
+                    stage::images(&h, f.payload())?,
+                    stage::proprio(&h, f.payload()),
+                    cams,
+                ),
+            );
+            while pending.len() > PENDING {
+                pending.pop_first();
+                unmatched += 1;
+            }
+        }
+        let Some(r) = r3df.wait_next(Duration::from_millis(20))? else {
+            continue;
+        };
+        let rh = *r.header();
+        let id = rh.source_frame_id;
+        // The frame normally arrived before its R3DF; give it a moment otherwise.
+        let mut tries = 0;
+        while !pending.contains_key(&id) && tries < 50 && !shutdown::requested() {
+            if let Some(f) = frames.wait_next(Duration::from_millis(20))? {
+                let h = *f.header();
+                if stage::check_frame(&c, &h).is_ok() {
+                    let cams = Cameras::new(
+                        &[stage::cameras(&h)],
+                        c.width as usize,
+                        c.height as usize,
+                        candle_core::DType::F32,
+                        &Device::Cpu,
+                    )?;
+                    pending.insert(
+                        h.frame_id,
+                        (
+                            stage::images(&h, f.payload())?,
+                            stage::proprio(&h, f.payload()),
+                            cams,
+                        ),
+                    );
+                }
+            }
+            tries += 1;
+        }
+        let Some((images, proprio, cams)) = pending.remove(&id) else {
+            unmatched += 1;
+            tracing::warn!(frame = id, "R3DF without its frame; skipped");
+            continue;
+        };
+        // Older frames will never get an R3DF now.
+        while pending.first_key_value().is_some_and(|(&k, _)| k < id) {
+            pending.pop_first();
+            unmatched += 1;
+        }
+        lat.received(&rh);
+        let t0 = clock::monotonic_ns();
+        let feat = stage::read_tensor(&r)?;
+        drop(r);
+        let emb = enc.encode(&images, Some(&feat), prope.as_ref().map(|p| (p, &cams)))?;
+        let cond = Tensor::cat(
+            &[
+                &emb,
+                &Tensor::from_vec(proprio, (1, c.proprio_dim as usize), &Device::Cpu)?,
+            ],
+            1,
+        )?;
+        let mut th = TensorHeader {
+            kind: TensorKind::Fused as u32,
+            ..rh
+        };
+        th.set_taps(&[]);
+        let now = lat.done(t0, rh.t_capture_ns);
+        stage::stamp(&mut th, Stage::Fuser, now);
+        stage::send_tensor(&mut out, th, &cond)?;
+    }
+    lat.finish(&c)?;
+    println!("unmatched {unmatched}; rejected {rejected}");
+    Ok(())
+}

@@ -1,0 +1,121 @@
+//! The slow encoder: VGGT on its own cadence. Schedules: `every` (frames with id ≡ 0 mod τ) or
+//! `free-running` (the newest frame, whenever the previous encode is done). Publishes S3DF — the
+//! aggregator outputs at the tap layers, patch tokens only, `(taps, V, P, 2C)` — with its source frame
+//! id. An optional extra delay per encode simulates a slower model (decoupling tests).
+
+use crate::config::{Mode, PipelineArgs};
+use crate::stage::{self, Latency};
+use anyhow::Result;
+use candle_core::Tensor;
+use r3dp_models::vggt::PATCH_START_IDX;
+use r3dp_schemas::{FrameHeader, Stage, Stream, TensorHeader, TensorKind, clock};
+use r3dp_transport::{PortOptions, ReadMode, Transport, shutdown};
+use std::time::Duration;
+
+/// Key-frame schedule.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Schedule {
+    /// Frames with id ≡ 0 (mod τ).
+    Every,
+    /// Always the newest frame once the previous encode is done (realtime only).
+    FreeRunning,
+}
+
+/// Slow-encoder settings.
+#[derive(Debug, Clone, clap::Args)]
+pub struct SlowArgs {
+    #[command(flatten)]
+    pub common: PipelineArgs,
+    #[arg(long, value_enum, default_value = "every")]
+    pub schedule: Schedule,
+    /// Extra delay after each encode, ms.
+    #[arg(long, default_value_t = 0)]
+    pub extra_delay_ms: u64,
+}
+
+/// Runs until SIGTERM.
+pub fn run(a: SlowArgs) -> Result<()> {
+    let c = &a.common;
+    c.validate()?;
+    anyhow::ensure!(
+        !(a.schedule == Schedule::FreeRunning && c.mode != Mode::Realtime),
+        "--schedule free-running only exists in realtime mode (lockstep and naive need fixed key frames)"
+    );
+    let model = stage::vggt(c)?;
+    let taps: Vec<usize> = model.config().dpt_taps.to_vec();
+    let tp = Transport::new(&c.ns()?, "slow-encoder")?;
+    let mode = if a.schedule == Schedule::FreeRunning {
+        ReadMode::Latest
+    } else {
+        ReadMode::Queue
+    };
+    let mut frames = tp.subscriber::<FrameHeader>(
+        Stream::Frames,
+        mode,
+        PortOptions::default().delivery(c.delivery(Stream::Frames)),
+    )?;
+    let s3df_delivery = match c.mode {
+        Mode::Realtime => Stream::S3df.realtime_delivery(),
+        _ => c.delivery(Stream::S3df),
+    };
+    let mut out = tp.publisher::<TensorHeader>(
+        Stream::S3df,
+        PortOptions::new(stage::feature_bytes(c)).delivery(s3df_delivery),
+    )?;
+    println!("ready");
+    let mut lat = Latency::new("slow_encoder");
+    let (mut rejected, mut encoded) = (0u64, 0u64);
+    while !shutdown::requested() {
+        // A slow publisher keeps late joiners' connections fresh (they get the latest S3DF).
+        out.update_connections()?;
+        let Some(f) = frames.wait_next(Duration::from_millis(100))? else {
+            continue;
+        };
+        let h = *f.header();
+        if a.schedule == Schedule::Every && h.frame_id % c.key_period() != 0 {
+            continue;
+        }
+        if let Err(e) = stage::check_frame(c, &h) {
+            rejected += 1;
+            tracing::error!(error = %e, rejected, "rejected frame");
+            continue;
+        }
+        lat.received(&h);
+        let t0 = clock::monotonic_ns();
+        let images = stage::images(&h, f.payload())?;
+        drop(f);
+        let tokens = model.aggregator.forward(&images, &taps)?.layers;
+        let patches = tokens
+            .values()
+            .map(|t| t.narrow(1, PATCH_START_IDX, t.dim(1)? - PATCH_START_IDX))
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        let s3df = Tensor::stack(&patches, 0)?;
+        let mut th = TensorHeader {
+            kind: TensorKind::S3df as u32,
+            source_frame_id: h.frame_id,
+            keyframe_id: h.frame_id,
+            t_capture_ns: h.t_capture_ns,
+            ..Default::default()
+        };
+        th.set_taps(&taps.iter().map(|&t| t as u32).collect::<Vec<_>>());
+        th.stage_done_ns[Stage::Camera as usize] = h.meta.t_send_ns;
+        let now = lat.done(t0, h.t_capture_ns);
+        stage::stamp(&mut th, Stage::SlowEncoder, now);
+        stage::send_tensor(&mut out, th, &s3df)?;
+        encoded += 1;
+        tracing::debug!(frame = h.frame_id, "S3DF sent");
+        let mut left = a.extra_delay_ms;
+        while left > 0 && !shutdown::requested() {
+            let step = left.min(50);
+            std::thread::sleep(Duration::from_millis(step));
+            left -= step;
+        }
+    }
+    lat.finish(c)?;
+    let st = frames.stats();
+    println!(
+        "encoded {encoded} key frames; rejected {rejected}; frames dropped {}",
+        st.dropped
+    );
+    Ok(())
+}
