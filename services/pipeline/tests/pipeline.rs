@@ -50,6 +50,17 @@ fn command(
 impl Pipeline {
     /// Starts slow-encoder, fast-encoder, fuser and policy and waits until each is ready.
     fn start(ns: &Namespace, mode: &str, tau: u64, out: &std::path::Path) -> Self {
+        Self::start_with(ns, mode, tau, out, &[])
+    }
+
+    /// As `start`, with extra arguments for the slow encoder.
+    fn start_with(
+        ns: &Namespace,
+        mode: &str,
+        tau: u64,
+        out: &std::path::Path,
+        slow_extra: &[&str],
+    ) -> Self {
         let mut services = Vec::new();
         for (name, bin) in [
             ("slow-encoder", SLOW),
@@ -57,9 +68,14 @@ impl Pipeline {
             ("fuser", FUSER),
             ("policy", POLICY),
         ] {
+            let extra = if name == "slow-encoder" {
+                slow_extra
+            } else {
+                &[]
+            };
             services.push((
                 name,
-                ChildGuard::spawn(command(bin, ns, mode, tau, out, &[])),
+                ChildGuard::spawn(command(bin, ns, mode, tau, out, extra)),
             ));
         }
         for (_, s) in &mut services {
@@ -92,20 +108,23 @@ impl Pipeline {
     }
 
     /// SIGTERM to every process; each must exit cleanly within 2 s.
-    fn stop(mut self) {
-        let mut all: Vec<(&str, ChildGuard)> = self.services.drain(..).collect();
+    fn stop(mut self) -> BTreeMap<&'static str, String> {
+        let mut all: Vec<(&'static str, ChildGuard)> = self.services.drain(..).collect();
         if let Some(c) = self.camera.take() {
             all.push(("camera", c));
         }
         for (_, c) in &all {
             c.signal(libc::SIGTERM);
         }
+        let mut stdout = BTreeMap::new();
         for (name, c) in &mut all {
             let status = c
                 .wait_timeout(Duration::from_secs(2))
                 .unwrap_or_else(|| panic!("{name} still running 2 s after SIGTERM"));
             assert!(status.success(), "{name} exited with {status:?}");
+            stdout.insert(*name, c.rest_of_stdout());
         }
+        stdout
     }
 }
 
@@ -113,6 +132,8 @@ impl Pipeline {
 #[derive(Default)]
 struct Seen {
     r3df_key: BTreeMap<u64, Vec<u64>>,
+    /// Arrival time of each R3DF, in order.
+    r3df_at: Vec<Instant>,
     fused: BTreeMap<u64, usize>,
     actions: BTreeMap<u64, Vec<Vec<u8>>>,
 }
@@ -125,11 +146,23 @@ struct Taps {
 
 impl Taps {
     fn open(tp: &Transport) -> Self {
-        let o = PortOptions::default().delivery(Delivery::Lossless { depth: 4 });
+        Self::open_with(tp, Some(Delivery::Lossless { depth: 4 }))
+    }
+
+    /// `delivery: None` means each stream's realtime delivery.
+    fn open_with(tp: &Transport, delivery: Option<Delivery>) -> Self {
+        let o =
+            |s: Stream| PortOptions::default().delivery(delivery.unwrap_or(s.realtime_delivery()));
         let mut t = Self {
-            r3df: tp.subscriber(Stream::R3df, ReadMode::Queue, o).unwrap(),
-            fused: tp.subscriber(Stream::Fused, ReadMode::Queue, o).unwrap(),
-            actions: tp.subscriber(Stream::Actions, ReadMode::Queue, o).unwrap(),
+            r3df: tp
+                .subscriber(Stream::R3df, ReadMode::Queue, o(Stream::R3df))
+                .unwrap(),
+            fused: tp
+                .subscriber(Stream::Fused, ReadMode::Queue, o(Stream::Fused))
+                .unwrap(),
+            actions: tp
+                .subscriber(Stream::Actions, ReadMode::Queue, o(Stream::Actions))
+                .unwrap(),
         };
         // Connect to the (existing) publishers now, before the first frame flows.
         for _ in 0..3 {
@@ -145,6 +178,7 @@ impl Taps {
                 .entry(s.header().source_frame_id)
                 .or_default()
                 .push(s.header().keyframe_id);
+            seen.r3df_at.push(Instant::now());
         }
         while let Some(s) = self.fused.try_next().unwrap() {
             *seen.fused.entry(s.header().source_frame_id).or_default() += 1;
@@ -159,9 +193,14 @@ impl Taps {
 
     /// Reads until every frame id below `n` has an action chunk, or `timeout`.
     fn collect(&mut self, n: u64, timeout: Duration) -> Seen {
+        self.collect_until(timeout, |s| s.actions.len() as u64 >= n)
+    }
+
+    /// Reads until `done(seen)` or `timeout`.
+    fn collect_until(&mut self, timeout: Duration, mut done: impl FnMut(&Seen) -> bool) -> Seen {
         let mut seen = Seen::default();
         let deadline = Instant::now() + timeout;
-        while (seen.actions.len() as u64) < n && Instant::now() < deadline {
+        while !done(&seen) && Instant::now() < deadline {
             self.drain(&mut seen);
             std::thread::sleep(Duration::from_millis(5));
         }
@@ -245,4 +284,121 @@ fn a_camera_source_that_does_not_exist_yet_is_a_clear_error() {
         !out.status.success() && err.contains("not implemented yet") && err.contains("issue #5"),
         "{err}"
     );
+}
+
+/// Realtime decoupling: with the slow encoder made 2 s slower per encode, the fast path keeps producing
+/// an R3DF per frame without stalling, and rebases on each late S3DF (gap larger than τ recorded).
+/// (The p99 comparison against the slow encoder switched off is a benchmark, not a timed test.)
+#[test]
+fn realtime_fast_path_never_waits_for_a_slow_encoder_and_rebases_when_its_feature_arrives() {
+    let (tau, frames) = (4, 80);
+    let ns = Namespace::unique("decouple");
+    let out = std::env::temp_dir().join(format!("r3dp-pipeline-{ns}"));
+    let mut p = Pipeline::start_with(&ns, "realtime", tau, &out, &["--extra-delay-ms", "2000"]);
+    let tp = Transport::new(&ns, "test-taps").unwrap();
+    let mut taps = Taps::open_with(&tp, None);
+    p.start_camera(&ns, "realtime", tau, &out, frames);
+    let seen = taps.collect_until(Duration::from_secs(120), |s| {
+        s.r3df_key.contains_key(&(frames - 1))
+    });
+    let stdout = p.stop();
+    let _ = std::fs::remove_dir_all(&out);
+    // Every frame yields an R3DF, unless the queue in front of the fast encoder overflowed while the
+    // two cores were busy — and then it is counted, never silent.
+    let dropped: u64 = stdout["fast-encoder"]
+        .rsplit("frames dropped ")
+        .next()
+        .and_then(|t| t.trim().parse().ok())
+        .unwrap_or_else(|| panic!("no drop count in {:?}", stdout["fast-encoder"]));
+    let missing: Vec<u64> = (0..frames)
+        .filter(|i| !seen.r3df_key.contains_key(i))
+        .collect();
+    eprintln!(
+        "decoupling: {} R3DF, {dropped} counted drops",
+        seen.r3df_key.len()
+    );
+    assert_eq!(
+        missing.len() as u64,
+        dropped,
+        "R3DF missing for {missing:?}, fast encoder counted {dropped} drops"
+    );
+    assert!(
+        dropped * 10 <= frames,
+        "{dropped} of {frames} frames dropped"
+    );
+    // The fast path did not stall on the 2 s encodes.
+    let worst = seen.r3df_at.windows(2).map(|w| w[1] - w[0]).max().unwrap();
+    assert!(
+        worst < Duration::from_millis(1500),
+        "R3DF stream stalled for {worst:?}"
+    );
+    // It rebased on late S3DFs: key frames are multiples of τ, and some R3DFs are far from theirs.
+    let keys: Vec<(u64, u64)> = seen
+        .r3df_key
+        .iter()
+        .map(|(&id, k)| (id, k[0]))
+        .filter(|(_, k)| *k != u64::MAX)
+        .collect();
+    assert!(!keys.is_empty(), "the fast encoder never rebased");
+    assert!(keys.iter().all(|(_, k)| k % tau == 0), "{keys:?}");
+    let distinct: std::collections::BTreeSet<u64> = keys.iter().map(|(_, k)| *k).collect();
+    assert!(distinct.len() >= 2, "only one rebase: {distinct:?}");
+    assert!(
+        keys.iter().any(|(id, k)| id - k > tau),
+        "no R3DF more than τ frames after its key frame: the slow encoder was not late"
+    );
+}
+
+/// Killing the slow encoder leaves the fast path running on its own predictions; a restarted slow
+/// encoder (same namespace, no manual clean-up) makes the fast encoder rebase again.
+#[test]
+fn fast_path_survives_the_slow_encoder_dying_and_rebases_after_its_restart() {
+    let tau = 4;
+    let ns = Namespace::unique("slowfault");
+    let out = std::env::temp_dir().join(format!("r3dp-pipeline-{ns}"));
+    let mut p = Pipeline::start(&ns, "realtime", tau, &out);
+    let tp = Transport::new(&ns, "test-taps").unwrap();
+    let mut taps = Taps::open_with(&tp, None);
+    p.start_camera(&ns, "realtime", tau, &out, 0);
+    let first = taps.collect_until(Duration::from_secs(60), |s| {
+        s.r3df_key.values().any(|k| k[0] != u64::MAX && k[0] >= 8)
+    });
+    let key_before = first
+        .r3df_key
+        .values()
+        .filter_map(|k| (k[0] != u64::MAX).then_some(k[0]))
+        .max()
+        .expect("rebased before the kill");
+    let (_, mut slow) = p.services.remove(0);
+    slow.kill(); // SIGKILL: no clean-up
+    let last_before = *first.r3df_key.keys().last().unwrap();
+    let during = taps.collect_until(Duration::from_secs(60), |s| s.r3df_key.len() >= 20);
+    assert!(
+        during.r3df_key.len() >= 20,
+        "fast path stopped with the slow encoder"
+    );
+    assert!(during.r3df_key.keys().all(|&id| id > last_before));
+    let stale_keys: std::collections::BTreeSet<u64> =
+        during.r3df_key.values().skip(4).map(|k| k[0]).collect();
+    assert!(
+        stale_keys.iter().all(|&k| k <= key_before + tau),
+        "new key frames without a slow encoder: {stale_keys:?}"
+    );
+    let mut restarted = ChildGuard::spawn(command(SLOW, &ns, "realtime", tau, &out, &[]));
+    restarted.wait_for_line("ready", Duration::from_secs(120));
+    let after = taps.collect_until(Duration::from_secs(60), |s| {
+        s.r3df_key
+            .values()
+            .any(|k| k[0] != u64::MAX && k[0] > key_before + 4 * tau)
+    });
+    assert!(
+        after
+            .r3df_key
+            .values()
+            .any(|k| k[0] != u64::MAX && k[0] > key_before + 4 * tau),
+        "no rebase after the restart"
+    );
+    p.services.insert(0, ("slow-encoder", restarted));
+    p.stop();
+    let _ = std::fs::remove_dir_all(&out);
 }
