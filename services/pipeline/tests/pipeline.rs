@@ -402,3 +402,84 @@ fn fast_path_survives_the_slow_encoder_dying_and_rebases_after_its_restart() {
     p.stop();
     let _ = std::fs::remove_dir_all(&out);
 }
+
+/// Naive mode (DP+VGGT): VGGT on every frame, no TFPNet — every R3DF is its own frame's S3DF.
+#[test]
+fn naive_mode_runs_vggt_on_every_frame_through_the_same_services() {
+    let frames = 12;
+    let ns = Namespace::unique("naive");
+    let out = std::env::temp_dir().join(format!("r3dp-pipeline-{ns}"));
+    let mut p = Pipeline::start(&ns, "naive", 8, &out);
+    let tp = Transport::new(&ns, "test-taps").unwrap();
+    let mut taps = Taps::open(&tp);
+    p.start_camera(&ns, "naive", 8, &out, frames);
+    let seen = taps.collect(frames, Duration::from_secs(120));
+    p.stop();
+    let _ = std::fs::remove_dir_all(&out);
+    assert_eq!(seen.actions.len() as u64, frames);
+    for (id, keys) in &seen.r3df_key {
+        assert_eq!(keys, &vec![*id], "frame {id}");
+    }
+}
+
+/// A frame that does not fit the loaded models is rejected with a logged error and a counter; the
+/// services keep running and process the frames after it. Every service heartbeats meanwhile.
+#[test]
+fn a_frame_with_the_wrong_view_count_is_rejected_and_the_services_keep_running() {
+    use r3dp_schemas::{FrameHeader, WireHeader};
+    let ns = Namespace::unique("badframe");
+    let out = std::env::temp_dir().join(format!("r3dp-pipeline-{ns}"));
+    let p = Pipeline::start(&ns, "realtime", 1000, &out);
+    let tp = Transport::new(&ns, "test-camera").unwrap();
+    let mut taps = Taps::open_with(&tp, None);
+    let good = r3dp_transport::pattern::frame_header(0, 2, 126, 224, 16);
+    let bytes = good.payload_bytes().unwrap();
+    let mut cam = tp
+        .publisher::<FrameHeader>(Stream::Frames, PortOptions::new(bytes))
+        .unwrap();
+    assert!(
+        cam.wait_for_subscribers(3, Duration::from_secs(60))
+            .unwrap()
+    );
+    let mut seen = Seen::default();
+    for id in 0..10u64 {
+        let views = if id == 5 { 1 } else { 2 };
+        let mut h = r3dp_transport::pattern::frame_header(id, views, 126, 224, 16);
+        h.t_capture_ns = r3dp_schemas::clock::monotonic_ns();
+        let n = h.payload_bytes().unwrap();
+        cam.send_copy(h, &vec![100u8; n]).unwrap();
+        let t = Instant::now();
+        while t.elapsed() < Duration::from_millis(100) {
+            taps.drain(&mut seen);
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    }
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while !seen.r3df_key.contains_key(&9) && Instant::now() < deadline {
+        taps.drain(&mut seen);
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    for stage in ["slow_encoder", "fast_encoder", "fuser", "policy"] {
+        let beat = std::fs::read_to_string(out.join("health").join(format!("{stage}.json")))
+            .unwrap_or_else(|e| panic!("{stage} heartbeat: {e}"));
+        assert!(beat.contains("\"pid\""), "{beat}");
+    }
+    let stdout = p.stop();
+    let _ = std::fs::remove_dir_all(&out);
+    let ids: Vec<u64> = seen.r3df_key.keys().copied().collect();
+    assert_eq!(
+        ids,
+        vec![0, 1, 2, 3, 4, 6, 7, 8, 9],
+        "the bad frame 5 is skipped, the rest processed"
+    );
+    assert!(
+        stdout["fast-encoder"].contains("rejected 1"),
+        "{}",
+        stdout["fast-encoder"]
+    );
+    assert!(
+        stdout["fuser"].contains("rejected 1"),
+        "{}",
+        stdout["fuser"]
+    );
+}

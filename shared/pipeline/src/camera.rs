@@ -106,12 +106,13 @@ pub fn run(a: CameraArgs) -> Result<()> {
         a.wait_subscribers
     );
     println!("ready");
-    let mut lat = Latency::new("camera");
+    let mut lat = Latency::new("camera", c);
     let mut exec = Executor::default();
     let period = Duration::from_secs_f64(1.0 / c.rate_hz);
     let start = Instant::now();
     let mut id = 0u64;
     while !shutdown::requested() && (a.frames == 0 || id < a.frames) {
+        lat.tick();
         if let Some(wait) =
             (start + period.mul_f64(id as f64)).checked_duration_since(Instant::now())
         {
@@ -124,6 +125,7 @@ pub fn run(a: CameraArgs) -> Result<()> {
         *loan.header_mut() = h;
         loan.send()?;
         id += 1;
+        lat.produced += 1;
         while let Some(s) = actions.try_next()? {
             exec.execute(s.header(), &mut lat);
         }

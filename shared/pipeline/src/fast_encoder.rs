@@ -63,14 +63,14 @@ pub fn run(c: PipelineArgs) -> Result<()> {
         PortOptions::new(stage::feature_bytes(&c)).delivery(c.delivery(Stream::R3df)),
     )?;
     println!("ready");
-    let mut lat = Latency::new("fast_encoder");
+    let mut lat = Latency::new("fast_encoder", &c);
     let n = (c.height as usize / 14) * (c.width as usize / 14);
     let mut prev = Tensor::zeros(
         (taps.len(), c.views as usize, n, d),
         DType::F32,
         &Device::Cpu,
     )?;
-    let (mut key, mut rejected, mut rebases, mut expected) = (NO_FRAME, 0u64, 0u64, None::<u64>);
+    let (mut key, mut rebases, mut expected) = (NO_FRAME, 0u64, None::<u64>);
     while !shutdown::requested() {
         let Some(f) = frames.wait_next(Duration::from_millis(100))? else {
             continue;
@@ -86,8 +86,7 @@ pub fn run(c: PipelineArgs) -> Result<()> {
         }
         expected = Some(h.frame_id + 1);
         if let Err(e) = stage::check_frame(&c, &h) {
-            rejected += 1;
-            tracing::error!(error = %e, rejected, "rejected frame");
+            lat.reject(&e);
             continue;
         }
         lat.received(&h);
@@ -141,7 +140,7 @@ pub fn run(c: PipelineArgs) -> Result<()> {
     }
     lat.finish(&c)?;
     println!(
-        "rebased {rebases} times; rejected {rejected}; frames dropped {}",
+        "rebased {rebases} times; frames dropped {}",
         frames.stats().dropped
     );
     Ok(())

@@ -37,16 +37,16 @@ pub fn run(c: PipelineArgs) -> Result<()> {
         PortOptions::new(cond_len * 4).delivery(c.delivery(Stream::Fused)),
     )?;
     println!("ready");
-    let mut lat = Latency::new("fuser");
+    let mut lat = Latency::new("fuser", &c);
     // frame id → (images, proprio, cameras)
     let mut pending: BTreeMap<u64, (Tensor, Vec<f32>, Cameras)> = BTreeMap::new();
-    let (mut unmatched, mut rejected) = (0u64, 0u64);
+    let mut unmatched = 0u64;
     while !shutdown::requested() {
+        lat.tick();
         while let Some(f) = frames.try_next()? {
             let h = *f.header();
             if let Err(e) = stage::check_frame(&c, &h) {
-                rejected += 1;
-                tracing::error!(error = %e, rejected, "rejected frame");
+                lat.reject(&e);
                 continue;
             }
             let cams = Cameras::new(
@@ -131,6 +131,6 @@ pub fn run(c: PipelineArgs) -> Result<()> {
         stage::send_tensor(&mut out, th, &cond)?;
     }
     lat.finish(&c)?;
-    println!("unmatched {unmatched}; rejected {rejected}");
+    println!("frames without an R3DF: {unmatched}");
     Ok(())
 }

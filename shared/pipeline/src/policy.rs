@@ -27,9 +27,10 @@ pub fn run(c: PipelineArgs) -> Result<()> {
         PortOptions::new(chunk_bytes).delivery(c.delivery(Stream::Actions)),
     )?;
     println!("ready");
-    let mut lat = Latency::new("policy");
+    let mut lat = Latency::new("policy", &c);
     let dt_ns = (1e9 / c.rate_hz) as u64;
     while !shutdown::requested() {
+        lat.tick();
         let Some(r) = fused.wait_next(Duration::from_millis(100))? else {
             continue;
         };

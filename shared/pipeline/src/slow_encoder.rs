@@ -63,9 +63,9 @@ pub fn run(a: SlowArgs) -> Result<()> {
         PortOptions::new(stage::feature_bytes(c)).delivery(s3df_delivery),
     )?;
     println!("ready");
-    let mut lat = Latency::new("slow_encoder");
-    let (mut rejected, mut encoded) = (0u64, 0u64);
+    let mut lat = Latency::new("slow_encoder", c);
     while !shutdown::requested() {
+        lat.tick();
         // A slow publisher keeps late joiners' connections fresh (they get the latest S3DF).
         out.update_connections()?;
         let Some(f) = frames.wait_next(Duration::from_millis(100))? else {
@@ -76,8 +76,7 @@ pub fn run(a: SlowArgs) -> Result<()> {
             continue;
         }
         if let Err(e) = stage::check_frame(c, &h) {
-            rejected += 1;
-            tracing::error!(error = %e, rejected, "rejected frame");
+            lat.reject(&e);
             continue;
         }
         lat.received(&h);
@@ -102,7 +101,6 @@ pub fn run(a: SlowArgs) -> Result<()> {
         let now = lat.done(t0, h.t_capture_ns);
         stage::stamp(&mut th, Stage::SlowEncoder, now);
         stage::send_tensor(&mut out, th, &s3df)?;
-        encoded += 1;
         tracing::debug!(frame = h.frame_id, "S3DF sent");
         let mut left = a.extra_delay_ms;
         while left > 0 && !shutdown::requested() {
@@ -113,9 +111,6 @@ pub fn run(a: SlowArgs) -> Result<()> {
     }
     lat.finish(c)?;
     let st = frames.stats();
-    println!(
-        "encoded {encoded} key frames; rejected {rejected}; frames dropped {}",
-        st.dropped
-    );
+    println!("frames dropped {}", st.dropped);
     Ok(())
 }

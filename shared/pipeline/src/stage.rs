@@ -179,17 +179,60 @@ pub fn feature_bytes(a: &PipelineArgs) -> usize {
     taps.len() * a.views as usize * (a.height as usize / 14) * (a.width as usize / 14) * d * 4
 }
 
-/// Per-stage latency histograms, written to `<out>/<stage>.json` at the end.
+/// Per-stage latency histograms, written to `<out>/<stage>.json` at the end, and the health
+/// heartbeat `<out>/health/<stage>.json`, rewritten (atomically) at least every 500 ms *from the stage's
+/// own loop* — so a stage stuck in a computation stops heartbeating, which the supervisor can read.
 pub struct Latency {
     stage: &'static str,
     pub hist: Histograms,
+    /// Outputs produced.
+    pub produced: u64,
+    /// Inputs rejected as malformed or not fitting the models.
+    pub rejected: u64,
+    /// Outputs finished later than one control period after capture.
+    pub deadline_misses: u64,
+    period_ns: u64,
+    health: std::path::PathBuf,
+    last_beat: std::time::Instant,
 }
 
 impl Latency {
-    pub fn new(stage: &'static str) -> Self {
-        Self {
+    /// Bookkeeping of `stage` for the pipeline `a`; writes the first heartbeat.
+    pub fn new(stage: &'static str, a: &PipelineArgs) -> Self {
+        let mut l = Self {
             stage,
             hist: Histograms::new(),
+            produced: 0,
+            rejected: 0,
+            deadline_misses: 0,
+            period_ns: (1e9 / a.rate_hz) as u64,
+            health: a.out.join("health").join(format!("{stage}.json")),
+            last_beat: std::time::Instant::now(),
+        };
+        l.beat();
+        l
+    }
+
+    fn beat(&mut self) {
+        let json = format!(
+            "{{\"stage\":\"{}\",\"pid\":{},\"t_ns\":{},\"produced\":{},\"rejected\":{},\"deadline_misses\":{}}}",
+            self.stage,
+            std::process::id(),
+            clock::monotonic_ns(),
+            self.produced,
+            self.rejected,
+            self.deadline_misses
+        );
+        if let Err(e) = r3dp_telemetry::write_atomic(&self.health, json.as_bytes()) {
+            tracing::warn!(error = %e, "heartbeat not written");
+        }
+        self.last_beat = std::time::Instant::now();
+    }
+
+    /// Call once per loop iteration: heartbeats when 500 ms have passed.
+    pub fn tick(&mut self) {
+        if self.last_beat.elapsed() >= std::time::Duration::from_millis(500) {
+            self.beat();
         }
     }
 
@@ -201,21 +244,37 @@ impl Latency {
         );
     }
 
-    /// Records compute time since `t0_ns` and end-to-end since `capture_ns`; returns now.
+    /// Records compute time since `t0_ns` and end-to-end since `capture_ns`, counts a deadline miss
+    /// when end-to-end exceeds the control period; returns now.
     pub fn done(&mut self, t0_ns: u64, capture_ns: u64) -> u64 {
         let now = clock::monotonic_ns();
+        let e2e = now.saturating_sub(capture_ns);
         self.hist.record_ns(
             &format!("{}.compute", self.stage),
             now.saturating_sub(t0_ns),
         );
-        self.hist.record_ns(
-            &format!("{}.end_to_end", self.stage),
-            now.saturating_sub(capture_ns),
-        );
+        self.hist
+            .record_ns(&format!("{}.end_to_end", self.stage), e2e);
+        self.produced += 1;
+        if e2e > self.period_ns {
+            self.deadline_misses += 1;
+        }
         now
     }
 
-    pub fn finish(&self, a: &PipelineArgs) -> Result<()> {
+    /// Counts a rejected input and logs why.
+    pub fn reject(&mut self, e: &anyhow::Error) {
+        self.rejected += 1;
+        tracing::error!(error = %e, rejected = self.rejected, "rejected frame");
+    }
+
+    /// Writes the histograms and a last heartbeat; prints the counters.
+    pub fn finish(&mut self, a: &PipelineArgs) -> Result<()> {
+        self.beat();
+        println!(
+            "{}: produced {}, rejected {}, deadline misses {}",
+            self.stage, self.produced, self.rejected, self.deadline_misses
+        );
         let p = a.out.join(format!("{}.json", self.stage));
         r3dp_telemetry::write_atomic(&p, self.hist.to_json().as_bytes())
             .with_context(|| format!("writing {}", p.display()))?;
