@@ -31,9 +31,28 @@ enum Cmd {
     Models(models::Args),
     /// VGGT forward latency, effective GFLOP/s against measured matmul GFLOP/s, and peak RSS.
     Vggt(vggt::Args),
+    /// Print the per-stage table of histogram files written by the services (`<out>/<stage>.json`),
+    /// each stage prefixed by its folder's name.
+    Summary {
+        /// Histogram JSON files.
+        files: Vec<std::path::PathBuf>,
+    },
     /// Internal: the receiving process of `transport`.
     #[command(hide = true)]
     TransportRx(transport::RxArgs),
+}
+
+fn summary(files: &[std::path::PathBuf]) -> Result<()> {
+    use anyhow::Context;
+    let mut all = r3dp_telemetry::Histograms::new();
+    for f in files {
+        let text = std::fs::read_to_string(f).with_context(|| format!("reading {}", f.display()))?;
+        let h = r3dp_telemetry::Histograms::from_json(&text).with_context(|| format!("parsing {}", f.display()))?;
+        let run = f.parent().and_then(|p| p.file_name()).map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        all.merge_prefixed(&format!("{run}: "), &h)?;
+    }
+    println!("{}", r3dp_telemetry::render_table(&all.summaries()));
+    Ok(())
 }
 
 fn main() {
@@ -42,6 +61,7 @@ fn main() {
         Cmd::Transport(a) => transport::run(a),
         Cmd::Models(a) => models::run(a),
         Cmd::Vggt(a) => vggt::run(a),
+        Cmd::Summary { files } => summary(&files),
         Cmd::TransportRx(a) => transport::rx(a),
     };
     if let Err(e) = result {
