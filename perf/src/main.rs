@@ -46,9 +46,15 @@ fn summary(files: &[std::path::PathBuf]) -> Result<()> {
     use anyhow::Context;
     let mut all = r3dp_telemetry::Histograms::new();
     for f in files {
-        let text = std::fs::read_to_string(f).with_context(|| format!("reading {}", f.display()))?;
-        let h = r3dp_telemetry::Histograms::from_json(&text).with_context(|| format!("parsing {}", f.display()))?;
-        let run = f.parent().and_then(|p| p.file_name()).map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let text =
+            std::fs::read_to_string(f).with_context(|| format!("reading {}", f.display()))?;
+        let h = r3dp_telemetry::Histograms::from_json(&text)
+            .with_context(|| format!("parsing {}", f.display()))?;
+        let run = f
+            .parent()
+            .and_then(|p| p.file_name())
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
         all.merge_prefixed(&format!("{run}: "), &h)?;
     }
     println!("{}", r3dp_telemetry::render_table(&all.summaries()));

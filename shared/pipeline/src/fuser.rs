@@ -8,12 +8,50 @@ use anyhow::Result;
 use candle_core::{Device, Tensor};
 use r3dp_models::prope::Cameras;
 use r3dp_schemas::{FrameHeader, Stage, Stream, TensorHeader, TensorKind, clock};
-use r3dp_transport::{PortOptions, ReadMode, Transport, shutdown};
+use r3dp_transport::{PortOptions, ReadMode, Received, Transport, shutdown};
 use std::collections::BTreeMap;
 use std::time::Duration;
 
 /// How many frames to hold while their R3DF is on its way.
 const PENDING: usize = 64;
+
+/// Frames waiting for their R3DF: id → (images, proprio, cameras).
+type Pending = BTreeMap<u64, (Tensor, Vec<f32>, Cameras)>;
+
+/// Checks a frame against the models and keeps it (bounded) until its R3DF arrives.
+fn admit(
+    c: &PipelineArgs,
+    lat: &mut Latency,
+    pending: &mut Pending,
+    unmatched: &mut u64,
+    f: &Received<FrameHeader>,
+) -> Result<()> {
+    let h = *f.header();
+    if let Err(e) = stage::check_frame(c, &h) {
+        lat.reject(&e);
+        return Ok(());
+    }
+    let cams = Cameras::new(
+        &[stage::cameras(&h)],
+        c.width as usize,
+        c.height as usize,
+        candle_core::DType::F32,
+        &Device::Cpu,
+    )?;
+    pending.insert(
+        h.frame_id,
+        (
+            stage::images(&h, f.payload())?,
+            stage::proprio(&h, f.payload()),
+            cams,
+        ),
+    );
+    while pending.len() > PENDING {
+        pending.pop_first();
+        *unmatched += 1;
+    }
+    Ok(())
+}
 
 /// Runs until SIGTERM.
 pub fn run(c: PipelineArgs) -> Result<()> {
@@ -38,36 +76,12 @@ pub fn run(c: PipelineArgs) -> Result<()> {
     )?;
     println!("ready");
     let mut lat = Latency::new("fuser", &c);
-    // frame id → (images, proprio, cameras)
-    let mut pending: BTreeMap<u64, (Tensor, Vec<f32>, Cameras)> = BTreeMap::new();
+    let mut pending = Pending::new();
     let mut unmatched = 0u64;
     while !shutdown::requested() {
         lat.tick();
         while let Some(f) = frames.try_next()? {
-            let h = *f.header();
-            if let Err(e) = stage::check_frame(&c, &h) {
-                lat.reject(&e);
-                continue;
-            }
-            let cams = Cameras::new(
-                &[stage::cameras(&h)],
-                c.width as usize,
-                c.height as usize,
-                candle_core::DType::F32,
-                &Device::Cpu,
-            )?;
-            pending.insert(
-                h.frame_id,
-                (
-                    stage::images(&h, f.payload())?,
-                    stage::proprio(&h, f.payload()),
-                    cams,
-                ),
-            );
-            while pending.len() > PENDING {
-                pending.pop_first();
-                unmatched += 1;
-            }
+            admit(&c, &mut lat, &mut pending, &mut unmatched, &f)?;
         }
         let Some(r) = r3df.wait_next(Duration::from_millis(20))? else {
             continue;
@@ -78,24 +92,7 @@ pub fn run(c: PipelineArgs) -> Result<()> {
         let mut tries = 0;
         while !pending.contains_key(&id) && tries < 50 && !shutdown::requested() {
             if let Some(f) = frames.wait_next(Duration::from_millis(20))? {
-                let h = *f.header();
-                if stage::check_frame(&c, &h).is_ok() {
-                    let cams = Cameras::new(
-                        &[stage::cameras(&h)],
-                        c.width as usize,
-                        c.height as usize,
-                        candle_core::DType::F32,
-                        &Device::Cpu,
-                    )?;
-                    pending.insert(
-                        h.frame_id,
-                        (
-                            stage::images(&h, f.payload())?,
-                            stage::proprio(&h, f.payload()),
-                            cams,
-                        ),
-                    );
-                }
+                admit(&c, &mut lat, &mut pending, &mut unmatched, &f)?;
             }
             tries += 1;
         }
