@@ -306,19 +306,7 @@ mod tests {
     use candle_nn::VarMap;
 
     fn var64(seed: u64, shape: &[usize]) -> Var {
-        let n = shape.iter().product();
-        Var::from_tensor(
-            &Tensor::from_vec(
-                r3dp_nn::init::randn_f32(seed, n)
-                    .into_iter()
-                    .map(f64::from)
-                    .collect::<Vec<_>>(),
-                shape,
-                &Device::Cpu,
-            )
-            .unwrap(),
-        )
-        .unwrap()
+        r3dp_nn::gradcheck::randn_var_f64(seed, shape)
     }
 
     #[test]

@@ -450,14 +450,7 @@ mod tests {
             .unwrap()
             .backward()
             .unwrap();
-        let missing: Vec<_> = vm
-            .data()
-            .lock()
-            .unwrap()
-            .iter()
-            .filter(|(_, v)| g.get(v).is_none())
-            .map(|(k, _)| k.clone())
-            .collect();
+        let missing = r3dp_nn::gradcheck::missing_grads(&vm, &g);
         assert!(missing.is_empty(), "no gradient for {missing:?}");
     }
 

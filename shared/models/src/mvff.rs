@@ -179,16 +179,7 @@ mod tests {
     }
 
     fn rand64(seed: u64, shape: &[usize]) -> Tensor {
-        let n = shape.iter().product();
-        Tensor::from_vec(
-            r3dp_nn::init::randn_f32(seed, n)
-                .into_iter()
-                .map(f64::from)
-                .collect::<Vec<_>>(),
-            shape,
-            &Device::Cpu,
-        )
-        .unwrap()
+        r3dp_nn::gradcheck::randn_f64(seed, shape)
     }
 
     fn rig(dt: DType) -> Cameras {

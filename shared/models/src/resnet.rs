@@ -248,19 +248,7 @@ mod tests {
     }
 
     fn var64(seed: u64, shape: &[usize]) -> Var {
-        let n = shape.iter().product();
-        Var::from_tensor(
-            &Tensor::from_vec(
-                r3dp_nn::init::randn_f32(seed, n)
-                    .into_iter()
-                    .map(f64::from)
-                    .collect::<Vec<_>>(),
-                shape,
-                &Device::Cpu,
-            )
-            .unwrap(),
-        )
-        .unwrap()
+        r3dp_nn::gradcheck::randn_var_f64(seed, shape)
     }
 
     #[test]
@@ -303,14 +291,7 @@ mod tests {
             .unwrap()
             .backward()
             .unwrap();
-        let missing: Vec<_> = vm
-            .data()
-            .lock()
-            .unwrap()
-            .iter()
-            .filter(|(_, v)| g.get(v).is_none())
-            .map(|(k, _)| k.clone())
-            .collect();
+        let missing = r3dp_nn::gradcheck::missing_grads(&vm, &g);
         assert!(missing.is_empty(), "no gradient for {missing:?}");
     }
 

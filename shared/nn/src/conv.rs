@@ -121,15 +121,10 @@ pub fn global_avg_pool2d(x: &Tensor) -> Result<Tensor> {
 mod tests {
     use super::*;
     use crate::gradcheck::check;
-    use candle_core::{Device, Var};
+    use candle_core::Var;
 
     fn t64(seed: u64, shape: &[usize]) -> Tensor {
-        let n = shape.iter().product();
-        let v: Vec<f64> = crate::init::randn_f32(seed, n)
-            .into_iter()
-            .map(f64::from)
-            .collect();
-        Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
+        crate::gradcheck::randn_f64(seed, shape)
     }
 
     fn max_abs(a: &Tensor, b: &Tensor) -> f64 {

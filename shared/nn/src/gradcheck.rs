@@ -91,6 +91,39 @@ pub fn check(
     Ok(report)
 }
 
+/// A seeded standard-normal f64 tensor on the CPU: the inputs of gradient checks.
+pub fn randn_f64(seed: u64, shape: &[usize]) -> Tensor {
+    let n = shape.iter().product();
+    let v: Vec<f64> = crate::init::randn_f32(seed, n)
+        .into_iter()
+        .map(f64::from)
+        .collect();
+    Tensor::from_vec(v, shape, &candle_core::Device::Cpu).expect("shape matches the element count")
+}
+
+/// [`randn_f64`] as a trainable `Var`.
+pub fn randn_var_f64(seed: u64, shape: &[usize]) -> Var {
+    Var::from_tensor(&randn_f64(seed, shape)).expect("a fresh tensor becomes a var")
+}
+
+/// Names of the vars in `varmap` that `grads` holds no gradient for — the check for models too large
+/// for a finite-difference check of every parameter.
+pub fn missing_grads(
+    varmap: &candle_nn::VarMap,
+    grads: &candle_core::backprop::GradStore,
+) -> Vec<String> {
+    let mut v: Vec<String> = varmap
+        .data()
+        .lock()
+        .expect("varmap lock")
+        .iter()
+        .filter(|(_, var)| grads.get(var).is_none())
+        .map(|(k, _)| k.clone())
+        .collect();
+    v.sort();
+    v
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

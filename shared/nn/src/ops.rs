@@ -80,12 +80,7 @@ mod tests {
     use candle_core::{DType, Device, Var};
 
     fn var(seed: u64, shape: &[usize]) -> Var {
-        let n = shape.iter().product();
-        let v: Vec<f64> = crate::init::randn_f32(seed, n)
-            .into_iter()
-            .map(f64::from)
-            .collect();
-        Var::from_tensor(&Tensor::from_vec(v, shape, &Device::Cpu).unwrap()).unwrap()
+        crate::gradcheck::randn_var_f64(seed, shape)
     }
 
     #[test]
