@@ -9,6 +9,7 @@
 //! `read_exact` has copied the last byte. Results come from HDR histograms.
 
 mod models;
+mod sim;
 mod transport;
 mod vggt;
 
@@ -31,6 +32,8 @@ enum Cmd {
     Models(models::Args),
     /// VGGT forward latency, effective GFLOP/s against measured matmul GFLOP/s, and peak RSS.
     Vggt(vggt::Args),
+    /// Simulator steps/s (physics + both views) and scripted-expert success rates.
+    Sim(sim::Args),
     /// Print the per-stage table of histogram files written by the services (`<out>/<stage>.json`),
     /// each stage prefixed by its folder's name.
     Summary {
@@ -67,6 +70,7 @@ fn main() {
         Cmd::Transport(a) => transport::run(a),
         Cmd::Models(a) => models::run(a),
         Cmd::Vggt(a) => vggt::run(a),
+        Cmd::Sim(a) => sim::run(a),
         Cmd::Summary { files } => summary(&files),
         Cmd::TransportRx(a) => transport::rx(a),
     };

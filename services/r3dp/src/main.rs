@@ -3,6 +3,7 @@
 //! Exit codes: 0 ok, 1 runtime failure, 2 usage or configuration error.
 
 mod demo;
+mod sim_cmd;
 mod vggt_cmd;
 
 use clap::{Parser, Subcommand};
@@ -35,9 +36,22 @@ enum Cmd {
         #[command(subcommand)]
         cmd: VggtCmd,
     },
+    /// Record scripted-expert episodes of a simulator task as MCAP files.
+    Record(sim_cmd::RecordArgs),
+    /// The built-in simulator.
+    Sim {
+        #[command(subcommand)]
+        cmd: SimCmd,
+    },
     /// Internal: the synthetic camera process of the demo.
     #[command(hide = true)]
     DemoCamera(demo::CameraArgs),
+}
+
+#[derive(Subcommand)]
+enum SimCmd {
+    /// Render both views of a task (optionally after some expert steps) to PNG.
+    Snapshot(sim_cmd::SnapshotArgs),
 }
 
 #[derive(Subcommand)]
@@ -62,6 +76,10 @@ fn main() {
         }
         Cmd::Up { config: None, demo } => demo::run(demo),
         Cmd::DemoCamera(a) => demo::camera(a),
+        Cmd::Record(a) => sim_cmd::record(a),
+        Cmd::Sim {
+            cmd: SimCmd::Snapshot(a),
+        } => sim_cmd::snapshot(a),
         Cmd::Vggt {
             cmd: VggtCmd::Run(a),
         } => vggt_cmd::run(a),

@@ -37,7 +37,11 @@ pub enum Error {
         what: String,
     },
     #[error("{path}: truncated MCAP (file is {len} bytes): {what}; was the recording interrupted?")]
-    Truncated { path: PathBuf, len: u64, what: String },
+    Truncated {
+        path: PathBuf,
+        len: u64,
+        what: String,
+    },
     #[error("{path}: unknown channel id {channel}")]
     UnknownChannel { path: PathBuf, channel: u16 },
 }
@@ -281,7 +285,10 @@ impl Recording {
                             corrupt(at, format!("inside the chunk at {k} of its data: {what}"))
                         })?;
                         let r = mcap::read::parse_record(op, body).map_err(|e| {
-                            corrupt(at, format!("record {op:#04x} at {k} of the chunk's data: {e}"))
+                            corrupt(
+                                at,
+                                format!("record {op:#04x} at {k} of the chunk's data: {e}"),
+                            )
                         })?;
                         collect(r, &mut schemas, &mut pending, &mut rec);
                         k = next;
@@ -337,7 +344,9 @@ type Schemas = HashMap<u16, (String, String, Vec<u8>)>;
 /// The record at `at` of `buf`: opcode, body and the offset after it, or why it does not fit.
 fn next_record(buf: &[u8], at: usize) -> std::result::Result<(u8, &[u8], usize), String> {
     if at + 9 > buf.len() {
-        return Err(format!("record header at byte offset {at} is cut off (no footer)"));
+        return Err(format!(
+            "record header at byte offset {at} is cut off (no footer)"
+        ));
     }
     let op = buf[at];
     let len = u64::from_le_bytes(buf[at + 1..at + 9].try_into().expect("8 bytes"));
@@ -365,7 +374,10 @@ fn decompress_chunk(
     data: &[u8],
 ) -> std::result::Result<Vec<u8>, String> {
     if h.uncompressed_size > MAX_CHUNK {
-        return Err(format!("uncompressed size {} is implausible", h.uncompressed_size));
+        return Err(format!(
+            "uncompressed size {} is implausible",
+            h.uncompressed_size
+        ));
     }
     let out = match h.compression.as_str() {
         "" => data.to_vec(),
@@ -433,7 +445,9 @@ mod tests {
             )
             .unwrap();
         for i in 0..50u32 {
-            let data: Vec<u8> = (0..4000).map(|k| ((k as u32 * 7 + i) % 251) as u8).collect();
+            let data: Vec<u8> = (0..4000)
+                .map(|k| ((k as u32 * 7 + i) % 251) as u8)
+                .collect();
             w.write(ch, u64::from(i) * 100, &data).unwrap();
         }
         w.metadata("episode", BTreeMap::from([("seed".into(), "3".into())]))
@@ -451,7 +465,7 @@ mod tests {
         let msgs: Vec<_> = r.on("/frames").collect();
         assert_eq!(msgs.len(), 50);
         assert_eq!(msgs[7].log_time, 700);
-        assert_eq!(msgs[7].data[3], ((21 + 7) % 251) as u8);
+        assert_eq!(msgs[7].data[3], 28);
         assert_eq!(r.channel("/frames").unwrap().schema_name, "r3dp.Test.v1");
         assert_eq!(r.metadata["episode"]["seed"], "3");
     }
@@ -471,18 +485,29 @@ mod tests {
         let path = sample(dir.path());
         let bytes = std::fs::read(&path).unwrap();
         for cut in [3, 20, bytes.len() / 2, bytes.len() - 3] {
-            let e = Recording::parse(&path, &bytes[..cut]).unwrap_err().to_string();
-            assert!(e.contains("a.mcap") && e.contains("truncated"), "{cut}: {e}");
+            let e = Recording::parse(&path, &bytes[..cut])
+                .unwrap_err()
+                .to_string();
+            assert!(
+                e.contains("a.mcap") && e.contains("truncated"),
+                "{cut}: {e}"
+            );
         }
         let mut bad = bytes.clone();
         bad[0] = b'X';
         let e = Recording::parse(&path, &bad).unwrap_err().to_string();
-        assert!(e.contains("byte offset 0") && e.contains("bad magic"), "{e}");
+        assert!(
+            e.contains("byte offset 0") && e.contains("bad magic"),
+            "{e}"
+        );
         // Flip bytes inside the first chunk's compressed data: the chunk CRC or zstd must catch it.
         let mut bad = bytes.clone();
         let header_len = u64::from_le_bytes(bad[9..17].try_into().unwrap()) as usize;
         let first_chunk = 8 + 9 + header_len;
-        assert_eq!(bad[first_chunk], 0x06, "the first record after the header is a chunk");
+        assert_eq!(
+            bad[first_chunk], 0x06,
+            "the first record after the header is a chunk"
+        );
         let mid = first_chunk + 200;
         for b in &mut bad[mid..mid + 16] {
             *b ^= 0x5a;

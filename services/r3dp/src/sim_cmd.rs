@@ -1,0 +1,125 @@
+//! `r3dp record` and `r3dp sim snapshot`: the simulator from the command line.
+
+use anyhow::{Context, Result, bail};
+use r3dp_sim::{EnvConfig, Expert, Task, episode};
+use std::path::PathBuf;
+
+/// Parses a task name (the error lists the tasks).
+fn task(s: &str) -> Result<Task, String> {
+    Task::parse(s).map_err(|e| e.to_string())
+}
+
+#[derive(clap::Args)]
+pub struct RecordArgs {
+    /// Task: pick-place, stack-blocks or handover.
+    #[arg(long, value_parser = task)]
+    task: Task,
+    /// Episodes to record.
+    #[arg(long, default_value_t = 10)]
+    episodes: u64,
+    /// Seed of the first episode; episode i uses seed + i.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Output folder (files `<task>-<seed>.mcap`).
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, default_value_t = 224)]
+    width: u32,
+    #[arg(long, default_value_t = 126)]
+    height: u32,
+    /// No progress bar (for logs and CI).
+    #[arg(long)]
+    no_progress: bool,
+}
+
+pub fn record(a: RecordArgs) -> Result<()> {
+    let config = EnvConfig {
+        width: a.width,
+        height: a.height,
+        ..Default::default()
+    };
+    let bar = if a.no_progress {
+        indicatif::ProgressBar::hidden()
+    } else {
+        indicatif::ProgressBar::new(a.episodes * u64::from(a.task.step_limit()))
+    };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{msg} [{bar:30}] {pos}/{len} steps (upper bound) {elapsed}",
+        )
+        .expect("static template")
+        .progress_chars("=> "),
+    );
+    let mut solved = 0;
+    for i in 0..a.episodes {
+        let seed = a.seed + i;
+        bar.set_message(format!("{} seed {seed}", a.task));
+        let path = a.out.join(format!("{}-{seed:04}.mcap", a.task));
+        let before = bar.position();
+        let meta = episode::record(a.task, seed, config, &path, || bar.inc(1))
+            .with_context(|| format!("recording {}", path.display()))?;
+        // Skip the unused part of this episode's step budget so the bar stays honest.
+        bar.set_position(before + u64::from(a.task.step_limit()));
+        solved += u64::from(meta.success);
+        bar.println(format!(
+            "{}: {} in {} steps",
+            path.display(),
+            if meta.success { "success" } else { "FAILED" },
+            meta.steps
+        ));
+    }
+    bar.finish_and_clear();
+    println!(
+        "recorded {} episodes of {} in {}: {solved} solved",
+        a.episodes,
+        a.task,
+        a.out.display()
+    );
+    Ok(())
+}
+
+#[derive(clap::Args)]
+pub struct SnapshotArgs {
+    #[arg(long, value_parser = task)]
+    task: Task,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Expert steps before the picture.
+    #[arg(long, default_value_t = 0)]
+    step: u32,
+    /// Output folder (files `<task>-<view>.png`).
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, default_value_t = 224)]
+    width: u32,
+    #[arg(long, default_value_t = 126)]
+    height: u32,
+}
+
+pub fn snapshot(a: SnapshotArgs) -> Result<()> {
+    let config = EnvConfig {
+        width: a.width,
+        height: a.height,
+        ..Default::default()
+    };
+    let mut env = r3dp_sim::Env::new(a.task, a.seed, config)?;
+    let mut expert = Expert::new(a.task, &env.world);
+    for _ in 0..a.step {
+        if env.success() {
+            bail!(
+                "{} seed {} is solved before step {}",
+                a.task,
+                a.seed,
+                a.step
+            );
+        }
+        let act = expert.act(&env.world);
+        env.step(&act)?;
+    }
+    for (cam, view) in env.cameras.iter().zip(env.render()) {
+        let path = a.out.join(format!("{}-{}.png", a.task, cam.name));
+        r3dp_sim::render::write_png(&view, &path)?;
+        println!("{}", path.display());
+    }
+    Ok(())
+}

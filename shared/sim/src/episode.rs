@@ -1,0 +1,273 @@
+//! Episodes as MCAP files: frames per view with calibration, proprio, actions, task, seed, success.
+//!
+//! Layout (one file per episode):
+//! * `/frames` — wire frames, exactly as the camera publishes them ([`FrameHeader`] bytes, then the
+//!   payload), so replay is bit-exact; log time = simulated time;
+//! * `/actions` — the `f32` action applied after each frame (one fewer than frames: the last frame
+//!   shows the outcome);
+//! * `/<view>/calibration` — `foxglove.CameraCalibration` (JSON), once per view, so Foxglove can show
+//!   the rig;
+//! * metadata record `r3dp.episode` — task, seed, success, steps, resolution, views, control period.
+
+use crate::{ACTION_DIM, Env, EnvConfig, Error, Expert, PROPRIO_DIM, Task};
+use r3dp_recording::{Recording, Schema, WIRE_ENCODING, Writer};
+use r3dp_schemas::{FrameHeader, WireHeader};
+use std::collections::BTreeMap;
+use std::path::Path;
+
+const FRAMES: &str = "/frames";
+const ACTIONS: &str = "/actions";
+const META: &str = "r3dp.episode";
+const FORMAT: &str = "1";
+
+const FRAME_LAYOUT: &str = "r3dp.FrameHeader.v1 (872 bytes, #[repr(C)], little-endian; see \
+schemas/src/frame.rs) followed by its payload: num_views planar RGB8 images [3,H,W], zero padding \
+to 8 bytes, proprio_len f32";
+const ACTION_LAYOUT: &str = "f32 little-endian [10]: left x, y, z, yaw, grip; right x, y, z, yaw, grip \
+(grip >= 0.5 opens)";
+const CAMERA_CALIBRATION_SCHEMA: &str = r#"{"title":"foxglove.CameraCalibration","type":"object","properties":{"timestamp":{"type":"object","properties":{"sec":{"type":"integer"},"nsec":{"type":"integer"}}},"frame_id":{"type":"string"},"width":{"type":"integer"},"height":{"type":"integer"},"distortion_model":{"type":"string"},"D":{"type":"array","items":{"type":"number"}},"K":{"type":"array","items":{"type":"number"}},"R":{"type":"array","items":{"type":"number"}},"P":{"type":"array","items":{"type":"number"}}}}"#;
+
+/// What an episode was.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EpisodeMeta {
+    pub task: Task,
+    pub seed: u64,
+    pub success: bool,
+    /// Actions applied.
+    pub steps: u32,
+    pub width: u32,
+    pub height: u32,
+    pub views: Vec<String>,
+    pub control_dt: f32,
+}
+
+/// A recorded episode, read back.
+#[derive(Debug, Clone)]
+pub struct Episode {
+    pub meta: EpisodeMeta,
+    /// Wire frames with their log times (ns of simulated time).
+    pub frames: Vec<(u64, FrameHeader, Vec<u8>)>,
+    pub actions: Vec<[f32; ACTION_DIM]>,
+}
+
+/// Runs the scripted expert on `task`/`seed` and records the episode to `path` (atomically).
+/// `on_step` is called after every step (for a progress bar).
+pub fn record(
+    task: Task,
+    seed: u64,
+    config: EnvConfig,
+    path: &Path,
+    mut on_step: impl FnMut(),
+) -> Result<EpisodeMeta, Error> {
+    let mut env = Env::new(task, seed, config)?;
+    let mut expert = Expert::new(task, &env.world);
+    let mut w = Writer::create(path)?;
+    let frames = w.channel(
+        FRAMES,
+        Schema::wire(FrameHeader::wire_type_name(), FRAME_LAYOUT),
+        WIRE_ENCODING,
+        &BTreeMap::new(),
+    )?;
+    let actions = w.channel(
+        ACTIONS,
+        Schema::wire("r3dp.Action.v1", ACTION_LAYOUT),
+        "r3dp-f32le",
+        &BTreeMap::new(),
+    )?;
+    for cam in &env.cameras {
+        let ch = w.channel(
+            &format!("/{}/calibration", cam.name),
+            Schema {
+                name: "foxglove.CameraCalibration",
+                encoding: "jsonschema",
+                data: CAMERA_CALIBRATION_SCHEMA.as_bytes(),
+            },
+            "json",
+            &BTreeMap::new(),
+        )?;
+        let k = cam.k_row_major();
+        let msg = serde_json::json!({
+            "timestamp": {"sec": 0, "nsec": 0},
+            "frame_id": cam.name,
+            "width": cam.width,
+            "height": cam.height,
+            "distortion_model": "plumb_bob",
+            "D": [0.0, 0.0, 0.0, 0.0, 0.0],
+            "K": k,
+            "R": [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+            "P": [k[0], k[1], k[2], 0.0, k[3], k[4], k[5], 0.0, k[6], k[7], k[8], 0.0],
+        });
+        w.write(ch, 0, msg.to_string().as_bytes())?;
+    }
+    let dt_ns = (f64::from(config.control_dt) * 1e9).round() as u64;
+    let mut success = env.success();
+    let mut id = 0u64;
+    loop {
+        let t = id * dt_ns;
+        let (h, payload) = env.frame(id, t);
+        let mut msg = bytemuck::bytes_of(&h).to_vec();
+        msg.extend_from_slice(&payload);
+        w.write(frames, t, &msg)?;
+        if success || env.timed_out() {
+            break;
+        }
+        let a = expert.act(&env.world);
+        w.write(actions, t, bytemuck::cast_slice(&a))?;
+        env.step(&a)?;
+        success = env.success();
+        id += 1;
+        on_step();
+    }
+    let meta = EpisodeMeta {
+        task,
+        seed,
+        success,
+        steps: env.steps,
+        width: config.width,
+        height: config.height,
+        views: env.cameras.iter().map(|c| c.name.clone()).collect(),
+        control_dt: config.control_dt,
+    };
+    w.metadata(META, meta.to_map())?;
+    w.finish()?;
+    Ok(meta)
+}
+
+impl EpisodeMeta {
+    fn to_map(&self) -> BTreeMap<String, String> {
+        BTreeMap::from([
+            ("format".into(), FORMAT.into()),
+            ("task".into(), self.task.name().into()),
+            ("seed".into(), self.seed.to_string()),
+            ("success".into(), self.success.to_string()),
+            ("steps".into(), self.steps.to_string()),
+            ("width".into(), self.width.to_string()),
+            ("height".into(), self.height.to_string()),
+            ("views".into(), self.views.join(",")),
+            ("control_dt".into(), self.control_dt.to_string()),
+            ("action_dim".into(), ACTION_DIM.to_string()),
+            ("proprio_dim".into(), PROPRIO_DIM.to_string()),
+        ])
+    }
+
+    fn from_map(path: &Path, m: &BTreeMap<String, String>) -> Result<Self, Error> {
+        let bad = |why: String| Error::NotAnEpisode {
+            path: path.to_owned(),
+            why,
+        };
+        let get = |k: &str| {
+            m.get(k)
+                .ok_or_else(|| bad(format!("metadata {META:?} has no {k:?}")))
+        };
+        fn num<T: std::str::FromStr>(
+            v: &str,
+            k: &str,
+            bad: &dyn Fn(String) -> Error,
+        ) -> Result<T, Error> {
+            v.parse()
+                .map_err(|_| bad(format!("metadata {k:?} = {v:?} is not a number")))
+        }
+        if get("format")? != FORMAT {
+            return Err(bad(format!(
+                "episode format {:?}, this build reads {FORMAT:?}",
+                get("format")?
+            )));
+        }
+        Ok(Self {
+            task: Task::parse(get("task")?)?,
+            seed: num(get("seed")?, "seed", &bad)?,
+            success: get("success")? == "true",
+            steps: num(get("steps")?, "steps", &bad)?,
+            width: num(get("width")?, "width", &bad)?,
+            height: num(get("height")?, "height", &bad)?,
+            views: get("views")?.split(',').map(str::to_owned).collect(),
+            control_dt: num(get("control_dt")?, "control_dt", &bad)?,
+        })
+    }
+}
+
+/// Splits a recorded wire frame into its header and payload, checking both.
+pub fn decode_frame(
+    path: &Path,
+    index: usize,
+    data: &[u8],
+) -> Result<(FrameHeader, Vec<u8>), Error> {
+    let n = size_of::<FrameHeader>();
+    if data.len() < n {
+        return Err(Error::NotAnEpisode {
+            path: path.to_owned(),
+            why: format!(
+                "frame message {index} has {} bytes, less than a frame header",
+                data.len()
+            ),
+        });
+    }
+    let h: FrameHeader = bytemuck::pod_read_unaligned(&data[..n]);
+    h.validate_with_payload(data.len() - n)
+        .map_err(|e| Error::NotAnEpisode {
+            path: path.to_owned(),
+            why: format!("frame message {index}: {e}"),
+        })?;
+    Ok((h, data[n..].to_vec()))
+}
+
+impl Episode {
+    /// Reads and checks an episode file.
+    pub fn read(path: &Path) -> Result<Self, Error> {
+        let rec = Recording::read(path)?;
+        let bad = |why: String| Error::NotAnEpisode {
+            path: path.to_owned(),
+            why,
+        };
+        let meta = rec
+            .metadata
+            .get(META)
+            .ok_or_else(|| bad(format!("no {META:?} metadata record")))?;
+        let meta = EpisodeMeta::from_map(path, meta)?;
+        let mut frames = Vec::new();
+        for (i, m) in rec.on(FRAMES).enumerate() {
+            let (h, payload) = decode_frame(path, i, &m.data)?;
+            if h.frame_id != i as u64
+                || h.num_views as usize != meta.views.len()
+                || h.width != meta.width
+                || h.height != meta.height
+            {
+                return Err(bad(format!(
+                    "frame message {i} is frame {} with {} views of {}×{}; the episode has \
+                     consecutive frames with {} views of {}×{}",
+                    h.frame_id,
+                    h.num_views,
+                    h.width,
+                    h.height,
+                    meta.views.len(),
+                    meta.width,
+                    meta.height
+                )));
+            }
+            frames.push((m.log_time, h, payload));
+        }
+        let mut actions = Vec::new();
+        for (i, m) in rec.on(ACTIONS).enumerate() {
+            let a: [f32; ACTION_DIM] = bytemuck::try_pod_read_unaligned(&m.data).map_err(|_| {
+                bad(format!(
+                    "action message {i} has {} bytes, expected {}",
+                    m.data.len(),
+                    4 * ACTION_DIM
+                ))
+            })?;
+            actions.push(a);
+        }
+        if frames.is_empty() || actions.len() + 1 != frames.len() {
+            return Err(bad(format!(
+                "{} frames and {} actions; expected one action per frame but the last",
+                frames.len(),
+                actions.len()
+            )));
+        }
+        Ok(Self {
+            meta,
+            frames,
+            actions,
+        })
+    }
+}
