@@ -105,14 +105,18 @@ impl Pipeline {
         out: &std::path::Path,
         frames: u64,
     ) {
-        let mut cam = ChildGuard::spawn(command(
-            CAMERA,
-            ns,
-            mode,
-            tau,
-            out,
-            &["--frames", &frames.to_string()],
-        ));
+        self.start_camera_with(ns, mode, tau, out, &["--frames", &frames.to_string()]);
+    }
+
+    fn start_camera_with(
+        &mut self,
+        ns: &Namespace,
+        mode: &str,
+        tau: u64,
+        out: &std::path::Path,
+        args: &[&str],
+    ) {
+        let mut cam = ChildGuard::spawn(command(CAMERA, ns, mode, tau, out, args));
         cam.wait_for_line("ready", Duration::from_secs(120));
         self.camera = Some(cam);
     }
@@ -271,7 +275,7 @@ fn five_processes_yield_exactly_one_r3df_embedding_and_chunk_per_frame_with_lock
             id - id % tau,
             "frame {id}: key frame"
         );
-        assert_eq!(seen.actions[&id][0].len(), 8 * 14 * 4);
+        assert_eq!(seen.actions[&id][0].len(), 8 * 10 * 4);
     }
 }
 
@@ -284,18 +288,157 @@ fn two_lockstep_runs_give_bit_identical_action_chunks() {
     assert_eq!(a.actions, b.actions);
 }
 
+/// The simulator camera closes the loop: it executes the policy's chunks (random weights, so the arms
+/// wander) and every frame still yields one chunk.
 #[test]
-fn a_camera_source_that_does_not_exist_yet_is_a_clear_error() {
-    let ns = Namespace::unique("nosim");
-    let out = Command::new(CAMERA)
-        .args(["--namespace", ns.as_str(), "--source", "sim"])
-        .output()
-        .unwrap();
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        !out.status.success() && err.contains("not implemented yet") && err.contains("issue #5"),
-        "{err}"
+fn the_simulator_camera_closes_the_loop_through_the_pipeline() {
+    let _one = one_pipeline();
+    let ns = Namespace::unique("simloop");
+    let out = std::env::temp_dir().join(format!("r3dp-pipeline-{ns}"));
+    let (frames, tau) = (40, 4);
+    let mut p = Pipeline::start(&ns, "lockstep", tau, &out);
+    let tp = Transport::new(&ns, "test-taps").unwrap();
+    let mut taps = Taps::open(&tp);
+    p.start_camera_with(
+        &ns,
+        "lockstep",
+        tau,
+        &out,
+        &[
+            "--frames",
+            &frames.to_string(),
+            "--source",
+            "sim",
+            "--task",
+            "stack-blocks",
+        ],
     );
+    let seen = taps.collect(frames, Duration::from_secs(240));
+    let stdout = p.stop();
+    assert_eq!(seen.actions.len() as u64, frames, "one chunk per frame");
+    let cam = &stdout["camera"];
+    let held: u64 = cam
+        .split("episodes ended")
+        .nth(1)
+        .and_then(|r| r.split(", ").nth(1))
+        .and_then(|r| r.split_whitespace().next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no simulator report in: {cam}"));
+    assert!(cam.contains("simulator stack-blocks"), "{cam}");
+    assert!(
+        held < frames - 1,
+        "the simulator executed policy steps: {cam}"
+    );
+    let _ = std::fs::remove_dir_all(out);
+}
+
+/// Replay publishes the recorded frames bit for bit (pixels, K, T_cw, proprio), ids consecutive.
+#[test]
+fn replaying_a_recording_publishes_its_frames_bit_exact() {
+    let _one = one_pipeline();
+    let dir = std::env::temp_dir().join(format!("r3dp-replay-{}", std::process::id()));
+    let file = dir.join("ep.mcap");
+    r3dp_sim::episode::record(
+        r3dp_sim::Task::PickPlace,
+        5,
+        r3dp_sim::EnvConfig::default(),
+        &file,
+        || {},
+    )
+    .unwrap();
+    let ep = r3dp_sim::Episode::read(&file).unwrap();
+    let ns = Namespace::unique("replay");
+    let out = dir.join("out");
+    let tau = 4;
+    let mut p = Pipeline::start(&ns, "lockstep", tau, &out);
+    let tp = Transport::new(&ns, "test-taps").unwrap();
+    let mut frames_in = tp
+        .subscriber::<r3dp_schemas::FrameHeader>(
+            Stream::Frames,
+            ReadMode::Queue,
+            PortOptions::default().delivery(Delivery::Lossless { depth: 4 }),
+        )
+        .unwrap();
+    let mut taps = Taps::open(&tp);
+    p.start_camera_with(
+        &ns,
+        "lockstep",
+        tau,
+        &out,
+        &[
+            "--source",
+            "replay",
+            "--replay",
+            file.to_str().unwrap(),
+            "--speed",
+            "0",
+            "--wait-subscribers",
+            "4",
+        ],
+    );
+    let n = ep.frames.len();
+    let mut got = Vec::new();
+    let deadline = Instant::now() + Duration::from_secs(240);
+    let mut seen = Seen::default();
+    while got.len() < n && Instant::now() < deadline {
+        while let Some(s) = frames_in.try_next().unwrap() {
+            got.push((*s.header(), s.payload().to_vec()));
+        }
+        taps.drain(&mut seen);
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    p.stop();
+    assert_eq!(got.len(), n, "every recorded frame arrives");
+    for (i, ((h, payload), (_, rh, rp))) in got.iter().zip(&ep.frames).enumerate() {
+        assert_eq!(h.frame_id, i as u64);
+        assert_eq!(h.intrinsics, rh.intrinsics, "frame {i} K");
+        assert_eq!(h.extrinsics, rh.extrinsics, "frame {i} T_cw");
+        assert!(
+            payload[..rp.len()] == rp[..],
+            "frame {i} pixels and proprio"
+        );
+    }
+    let _ = std::fs::remove_dir_all(dir);
+}
+
+#[test]
+fn bad_camera_sources_are_clear_errors() {
+    let dir = std::env::temp_dir().join(format!("r3dp-badsrc-{}", std::process::id()));
+    let paper = dir.join("paper.mcap");
+    let config = r3dp_sim::EnvConfig {
+        width: 308,
+        height: 168,
+        ..Default::default()
+    };
+    r3dp_sim::episode::record(r3dp_sim::Task::PickPlace, 0, config, &paper, || {}).unwrap();
+    let bytes = std::fs::read(&paper).unwrap();
+    let cut = dir.join("cut.mcap");
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+    let camera_err = |args: &[&str]| {
+        let ns = Namespace::unique("badsrc");
+        let out = Command::new(CAMERA)
+            .args(["--namespace", ns.as_str()])
+            .args(args)
+            .output()
+            .unwrap();
+        assert!(!out.status.success(), "{args:?} must fail");
+        String::from_utf8_lossy(&out.stderr).into_owned()
+    };
+    let e = camera_err(&["--source", "sim", "--task", "juggle"]);
+    assert!(
+        e.contains("juggle") && e.contains("pick-place, stack-blocks, handover"),
+        "{e}"
+    );
+    let e = camera_err(&["--source", "replay", "--replay", paper.to_str().unwrap()]);
+    assert!(
+        e.contains("paper.mcap") && e.contains("308×168") && e.contains("--width 224"),
+        "{e}"
+    );
+    let e = camera_err(&["--source", "replay", "--replay", cut.to_str().unwrap()]);
+    assert!(e.contains("cut.mcap") && e.contains("byte offset"), "{e}");
+    let e = camera_err(&["--source", "replay"]);
+    assert!(e.contains("--replay"), "{e}");
+    let _ = std::fs::remove_dir_all(dir);
 }
 
 /// Realtime decoupling: with the slow encoder made 2 s slower per encode, the fast path keeps producing
@@ -455,7 +598,7 @@ fn a_frame_with_the_wrong_view_count_is_rejected_and_the_services_keep_running()
     let p = Pipeline::start(&ns, "realtime", 1000, &out);
     let tp = Transport::new(&ns, "test-camera").unwrap();
     let mut taps = Taps::open_with(&tp, None);
-    let good = r3dp_transport::pattern::frame_header(0, 2, 126, 224, 16);
+    let good = r3dp_transport::pattern::frame_header(0, 2, 126, 224, 10);
     let bytes = good.payload_bytes().unwrap();
     let mut cam = tp
         .publisher::<FrameHeader>(Stream::Frames, PortOptions::new(bytes))
@@ -467,7 +610,7 @@ fn a_frame_with_the_wrong_view_count_is_rejected_and_the_services_keep_running()
     let mut seen = Seen::default();
     for id in 0..10u64 {
         let views = if id == 5 { 1 } else { 2 };
-        let mut h = r3dp_transport::pattern::frame_header(id, views, 126, 224, 16);
+        let mut h = r3dp_transport::pattern::frame_header(id, views, 126, 224, 10);
         h.t_capture_ns = r3dp_schemas::clock::monotonic_ns();
         let n = h.payload_bytes().unwrap();
         cam.send_copy(h, &vec![100u8; n]).unwrap();

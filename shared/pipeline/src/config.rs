@@ -35,11 +35,11 @@ pub struct PipelineArgs {
     /// Image width (a multiple of 14, at least 32).
     #[arg(long, default_value_t = 224)]
     pub width: u32,
-    /// Proprioception values per frame.
-    #[arg(long, default_value_t = 16)]
+    /// Proprioception values per frame (the simulator's: x, y, z, yaw, opening per arm).
+    #[arg(long, default_value_t = 10)]
     pub proprio_dim: u32,
-    /// Action values per step.
-    #[arg(long, default_value_t = 14)]
+    /// Action values per step (the simulator's: x, y, z, yaw, grip per arm).
+    #[arg(long, default_value_t = 10)]
     pub action_dim: u32,
     /// Seed of the random weights and the diffusion noise.
     #[arg(long, default_value_t = 0)]
