@@ -4,10 +4,10 @@
 
 mod demo;
 mod sim_cmd;
+mod up_cmd;
 mod vggt_cmd;
 
 use clap::{Parser, Subcommand};
-use std::path::PathBuf;
 
 #[derive(Parser)]
 #[command(
@@ -22,15 +22,14 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Cmd {
-    /// Launch a pipeline. Without CONFIG: the embedded default, which — until the pipeline services
-    /// exist — is the transport demo: a synthetic two-view camera process streams frames through
-    /// iceoryx2 shared memory to this process, which checks every frame and prints the latency table.
-    Up {
-        /// Pipeline config (TOML). Not supported yet: the supervisor is a later milestone.
-        config: Option<PathBuf>,
-        #[command(flatten)]
-        demo: demo::DemoArgs,
-    },
+    /// Launch the pipeline from a config (default: the embedded simulator pipeline), supervise it,
+    /// and print the per-stage latency table when it ends.
+    Up(up_cmd::UpArgs),
+    /// Validate a pipeline config without starting anything.
+    Check(up_cmd::CheckArgs),
+    /// The transport demo: a synthetic two-view camera process streams frames through iceoryx2
+    /// shared memory to this process, which checks every frame and prints the latency table.
+    Demo(demo::DemoArgs),
     /// VGGT, the slow encoder: run it offline (e.g. to cache teacher features for TFPNet training).
     Vggt {
         #[command(subcommand)]
@@ -63,18 +62,12 @@ enum VggtCmd {
 fn main() {
     r3dp_telemetry::init("r3dp", r3dp_telemetry::LogFormat::from_env());
     let result = match Cli::parse().cmd {
-        Cmd::Up {
-            config: Some(path), ..
-        } => {
-            eprintln!(
-                "error: pipeline configs are not supported yet ({}): the supervisor and the five \
-                 pipeline services are later milestones. Run `r3dp up` without a config for the \
-                 embedded transport demo.",
-                path.display()
-            );
-            std::process::exit(2);
-        }
-        Cmd::Up { config: None, demo } => demo::run(demo),
+        Cmd::Up(a) => match up_cmd::up(a) {
+            Ok(code) => std::process::exit(code),
+            Err(e) => Err(e),
+        },
+        Cmd::Check(a) => std::process::exit(up_cmd::check(a)),
+        Cmd::Demo(a) => demo::run(a),
         Cmd::DemoCamera(a) => demo::camera(a),
         Cmd::Record(a) => sim_cmd::record(a),
         Cmd::Sim {

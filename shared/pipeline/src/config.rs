@@ -50,6 +50,12 @@ pub struct PipelineArgs {
     /// Folder for the stage's histogram file.
     #[arg(long, default_value = "runs/pipeline")]
     pub out: PathBuf,
+    /// Fault injection (supervisor tests): exit with status 3 after producing this many outputs.
+    #[arg(long, hide = true)]
+    pub fault_crash_after: Option<u64>,
+    /// Fault injection (supervisor tests): stop working and heartbeating after this many outputs.
+    #[arg(long, hide = true)]
+    pub fault_hang_after: Option<u64>,
 }
 
 impl PipelineArgs {

@@ -72,6 +72,8 @@ pub fn run(c: PipelineArgs) -> Result<()> {
     )?;
     let (mut key, mut rebases, mut expected) = (NO_FRAME, 0u64, None::<u64>);
     while !shutdown::requested() {
+        lat.tick();
+        lat.dropped = frames.stats().dropped;
         let Some(f) = frames.wait_next(Duration::from_millis(100))? else {
             continue;
         };

@@ -80,6 +80,7 @@ pub fn run(c: PipelineArgs) -> Result<()> {
     let mut unmatched = 0u64;
     while !shutdown::requested() {
         lat.tick();
+        lat.dropped = r3df.stats().dropped;
         while let Some(f) = frames.try_next()? {
             admit(&c, &mut lat, &mut pending, &mut unmatched, &f)?;
         }

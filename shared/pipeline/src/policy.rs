@@ -31,6 +31,7 @@ pub fn run(c: PipelineArgs) -> Result<()> {
     let dt_ns = (1e9 / c.rate_hz) as u64;
     while !shutdown::requested() {
         lat.tick();
+        lat.dropped = fused.stats().dropped;
         let Some(r) = fused.wait_next(Duration::from_millis(100))? else {
             continue;
         };

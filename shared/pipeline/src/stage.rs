@@ -191,7 +191,11 @@ pub struct Latency {
     pub rejected: u64,
     /// Outputs finished later than one control period after capture.
     pub deadline_misses: u64,
+    /// Inputs lost before this stage read them (queue overflow), from the subscriber's sequence gaps.
+    pub dropped: u64,
     period_ns: u64,
+    crash_after: Option<u64>,
+    hang_after: Option<u64>,
     health: std::path::PathBuf,
     last_beat: std::time::Instant,
 }
@@ -205,7 +209,10 @@ impl Latency {
             produced: 0,
             rejected: 0,
             deadline_misses: 0,
+            dropped: 0,
             period_ns: (1e9 / a.rate_hz) as u64,
+            crash_after: a.fault_crash_after,
+            hang_after: a.fault_hang_after,
             health: a.out.join("health").join(format!("{stage}.json")),
             last_beat: std::time::Instant::now(),
         };
@@ -215,13 +222,14 @@ impl Latency {
 
     fn beat(&mut self) {
         let json = format!(
-            "{{\"stage\":\"{}\",\"pid\":{},\"t_ns\":{},\"produced\":{},\"rejected\":{},\"deadline_misses\":{}}}",
+            "{{\"stage\":\"{}\",\"pid\":{},\"t_ns\":{},\"produced\":{},\"rejected\":{},\"deadline_misses\":{},\"dropped\":{}}}",
             self.stage,
             std::process::id(),
             clock::monotonic_ns(),
             self.produced,
             self.rejected,
-            self.deadline_misses
+            self.deadline_misses,
+            self.dropped
         );
         if let Err(e) = r3dp_telemetry::write_atomic(&self.health, json.as_bytes()) {
             tracing::warn!(error = %e, "heartbeat not written");
@@ -229,8 +237,18 @@ impl Latency {
         self.last_beat = std::time::Instant::now();
     }
 
-    /// Call once per loop iteration: heartbeats when 500 ms have passed.
+    /// Call once per loop iteration: heartbeats when 500 ms have passed (and applies injected faults).
     pub fn tick(&mut self) {
+        if self.crash_after.is_some_and(|n| self.produced >= n) {
+            tracing::error!(produced = self.produced, "fault injection: crashing");
+            std::process::exit(3);
+        }
+        if self.hang_after.is_some_and(|n| self.produced >= n) {
+            tracing::error!(produced = self.produced, "fault injection: hanging");
+            loop {
+                std::thread::sleep(std::time::Duration::from_secs(3600));
+            }
+        }
         if self.last_beat.elapsed() >= std::time::Duration::from_millis(500) {
             self.beat();
         }
@@ -272,8 +290,8 @@ impl Latency {
     pub fn finish(&mut self, a: &PipelineArgs) -> Result<()> {
         self.beat();
         println!(
-            "{}: produced {}, rejected {}, deadline misses {}",
-            self.stage, self.produced, self.rejected, self.deadline_misses
+            "{}: produced {}, rejected {}, deadline misses {}, dropped {}",
+            self.stage, self.produced, self.rejected, self.deadline_misses, self.dropped
         );
         let p = a.out.join(format!("{}.json", self.stage));
         r3dp_telemetry::write_atomic(&p, self.hist.to_json().as_bytes())

@@ -171,6 +171,42 @@ impl Transport {
         Ok(config)
     }
 
+    /// Files iceoryx2 holds for `namespace` right now: everything under its root folder and its
+    /// shared-memory segments in `/dev/shm`. Empty once every process of the namespace is gone and
+    /// cleaned up (the supervisor's and the tests' check for leftovers). Not counted: the 16-byte
+    /// `*.global_mgmt` node counter, which iceoryx2 0.10 keeps per domain by design (persistent,
+    /// without owner; removing it is only safe when no process could still join the domain).
+    pub fn leftovers(namespace: &Namespace) -> Vec<PathBuf> {
+        fn walk(dir: &std::path::Path, out: &mut Vec<PathBuf>) {
+            let Ok(entries) = std::fs::read_dir(dir) else {
+                return;
+            };
+            for e in entries.flatten() {
+                let p = e.path();
+                if p.is_dir() {
+                    walk(&p, out);
+                } else {
+                    out.push(p);
+                }
+            }
+        }
+        let mut out = Vec::new();
+        walk(&Self::runtime_root().join(namespace.as_str()), &mut out);
+        let prefix = format!("r3dp{:08x}_", fnv1a32(namespace.as_str().as_bytes()));
+        if let Ok(entries) = std::fs::read_dir("/dev/shm") {
+            out.extend(
+                entries
+                    .flatten()
+                    .filter(|e| {
+                        let name = e.file_name().to_string_lossy().into_owned();
+                        name.starts_with(&prefix) && !name.ends_with(".global_mgmt")
+                    })
+                    .map(|e| e.path()),
+            );
+        }
+        out
+    }
+
     fn runtime_root() -> PathBuf {
         std::env::var_os("R3DP_RUNTIME_DIR")
             .map(PathBuf::from)

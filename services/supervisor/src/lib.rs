@@ -1,0 +1,78 @@
+//! The R3DP supervisor (`r3dp up CONFIG`): reads a TOML pipeline config, starts the services in
+//! dependency order, waits for each one's `ready`, restarts crashed or hung services by policy,
+//! turns SIGINT/SIGTERM into a clean shutdown of every child, and reports per-stage latency.
+
+pub mod config;
+mod run;
+
+pub use config::{Config, ConfigError};
+pub use run::{Error, NodeReport, Outcome, RunReport, Supervisor};
+
+use r3dp_telemetry::Histograms;
+use std::fmt::Write as _;
+
+/// The embedded default: the simulator camera in closed loop, CPU presets, τ = 8, 20 s.
+pub const DEFAULT_CONFIG: &str = include_str!("../../../configs/default.toml");
+
+/// Merges the services' histogram files into `<out>/histograms.json` and renders the end-of-run
+/// report: the per-stage latency table, then restarts and counters per service.
+pub fn report(config: &Config, run: &RunReport) -> Result<String, r3dp_telemetry::Error> {
+    let mut all = Histograms::new();
+    for n in &config.nodes {
+        let dir = config.node_out(n);
+        let Ok(entries) = std::fs::read_dir(&dir) else {
+            continue;
+        };
+        let mut files: Vec<_> = entries
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.extension().is_some_and(|x| x == "json"))
+            .collect();
+        files.sort();
+        for f in files {
+            let Ok(text) = std::fs::read_to_string(&f) else {
+                continue;
+            };
+            match Histograms::from_json(&text) {
+                Ok(h) => all.merge(&h)?,
+                Err(e) => {
+                    tracing::warn!(file = %f.display(), error = %e, "unreadable histogram file")
+                }
+            }
+        }
+    }
+    let out = &config.pipeline.out;
+    r3dp_telemetry::write_atomic(&out.join("histograms.json"), all.to_json().as_bytes())?;
+    let mut s = r3dp_telemetry::render_table(&all.summaries());
+    let _ = writeln!(
+        s,
+        "\n{:<14} {:>8} {:>9} {:>9} {:>16} {:>8}",
+        "service", "restarts", "produced", "rejected", "deadline misses", "dropped"
+    );
+    for n in &run.nodes {
+        let get = |k: &str| {
+            n.heartbeat
+                .as_ref()
+                .and_then(|h| h.get(k))
+                .and_then(serde_json::Value::as_u64)
+                .map_or("-".to_owned(), |v| v.to_string())
+        };
+        let _ = writeln!(
+            s,
+            "{:<14} {:>8} {:>9} {:>9} {:>16} {:>8}",
+            n.id,
+            n.restarts,
+            get("produced"),
+            get("rejected"),
+            get("deadline_misses"),
+            get("dropped")
+        );
+    }
+    let _ = write!(
+        s,
+        "\nran {:.1} s; histograms in {}",
+        run.elapsed.as_secs_f64(),
+        out.join("histograms.json").display()
+    );
+    r3dp_telemetry::write_atomic(&out.join("summary.txt"), s.as_bytes())?;
+    Ok(s)
+}

@@ -1,0 +1,481 @@
+//! Launching and watching the services: start in dependency order with a ready handshake, restart by
+//! policy with doubling back-off, kill hung services, shut everything down on SIGINT/SIGTERM.
+
+use crate::config::{Config, Node, RestartPolicy};
+use crossbeam::channel::{Receiver, Sender, unbounded};
+use std::collections::VecDeque;
+use std::io::{BufRead, BufReader, Write};
+use std::os::unix::process::{CommandExt, ExitStatusExt};
+use std::path::PathBuf;
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+/// Lines of a service's output kept for error messages.
+const TAIL: usize = 12;
+/// Grace between SIGTERM and SIGKILL at shutdown.
+const STOP_GRACE: Duration = Duration::from_millis(1500);
+const POLL: Duration = Duration::from_millis(50);
+
+/// Supervisor errors.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    #[error("{node}: could not start {binary}: {source}")]
+    Spawn {
+        node: String,
+        binary: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+}
+
+/// How a run ended.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Outcome {
+    /// The configured duration passed (or every service finished on its own).
+    Completed,
+    /// SIGINT / SIGTERM.
+    Interrupted,
+    /// A service could not be kept running; the reason.
+    Failed(String),
+}
+
+/// What each service did.
+#[derive(Debug, Clone)]
+pub struct NodeReport {
+    pub id: String,
+    pub restarts: u32,
+    /// Last heartbeat's counters (absent if it never wrote one).
+    pub heartbeat: Option<serde_json::Value>,
+}
+
+/// A finished run.
+#[derive(Debug, Clone)]
+pub struct RunReport {
+    pub outcome: Outcome,
+    pub nodes: Vec<NodeReport>,
+    pub elapsed: Duration,
+}
+
+struct Line {
+    service: usize,
+    generation: u32,
+    text: String,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum State {
+    Starting { since: Instant },
+    Running { since: Instant },
+    Backoff { until: Instant },
+    Finished,
+}
+
+struct Service {
+    node: Node,
+    args: Vec<String>,
+    out: PathBuf,
+    child: Option<Child>,
+    generation: u32,
+    state: State,
+    /// Failure times inside the restart window.
+    failures: VecDeque<Instant>,
+    restarts: u32,
+    tail: Arc<Mutex<VecDeque<String>>>,
+}
+
+impl Service {
+    fn last_lines(&self) -> String {
+        let t = self.tail.lock().unwrap_or_else(|p| p.into_inner());
+        if t.is_empty() {
+            "(no output)".into()
+        } else {
+            t.iter().map(|l| format!("\n    {l}")).collect()
+        }
+    }
+
+    fn spawn(&mut self, index: usize, tx: &Sender<Line>) -> Result<(), Error> {
+        let log_path = self.out.join(format!("{}.log", self.node.id));
+        let io = |source| Error::Io {
+            path: log_path.clone(),
+            source,
+        };
+        std::fs::create_dir_all(&self.out).map_err(io)?;
+        // A stale heartbeat from an earlier run must not count for this one.
+        let _ = std::fs::remove_dir_all(self.out.join("health"));
+        let log = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&log_path)
+            .map_err(io)?;
+        let log = Arc::new(Mutex::new(log));
+        let mut cmd = Command::new(&self.node.binary);
+        cmd.args(&self.args)
+            .envs(&self.node.env)
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped());
+        let affinity = self.node.cpu_affinity.clone();
+        // SAFETY: only async-signal-safe libc calls between fork and exec.
+        unsafe {
+            cmd.pre_exec(move || {
+                // Own process group: terminal signals reach the supervisor, which forwards them.
+                libc::setpgid(0, 0);
+                // Die with the supervisor, even if it is killed: no orphans.
+                libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL);
+                if let Some(cores) = &affinity {
+                    let mut set: libc::cpu_set_t = std::mem::zeroed();
+                    for &c in cores {
+                        libc::CPU_SET(c, &mut set);
+                    }
+                    if libc::sched_setaffinity(0, size_of::<libc::cpu_set_t>(), &set) != 0 {
+                        return Err(std::io::Error::last_os_error());
+                    }
+                }
+                Ok(())
+            });
+        }
+        let mut child = cmd.spawn().map_err(|source| Error::Spawn {
+            node: self.node.id.clone(),
+            binary: self.node.binary.clone(),
+            source,
+        })?;
+        self.generation += 1;
+        let generation = self.generation;
+        let stdout = child.stdout.take().expect("piped");
+        let stderr = child.stderr.take().expect("piped");
+        for (stream, forward) in [
+            (Box::new(stdout) as Box<dyn std::io::Read + Send>, true),
+            (Box::new(stderr), false),
+        ] {
+            let (tx, log, tail) = (tx.clone(), log.clone(), self.tail.clone());
+            std::thread::spawn(move || {
+                for line in BufReader::new(stream).lines() {
+                    let Ok(text) = line else { break };
+                    if let Ok(mut f) = log.lock() {
+                        let _ = writeln!(f, "{text}");
+                    }
+                    if let Ok(mut t) = tail.lock() {
+                        if t.len() == TAIL {
+                            t.pop_front();
+                        }
+                        t.push_back(text.clone());
+                    }
+                    if forward
+                        && tx
+                            .send(Line {
+                                service: index,
+                                generation,
+                                text,
+                            })
+                            .is_err()
+                    {
+                        break;
+                    }
+                }
+            });
+        }
+        tracing::info!(node = %self.node.id, pid = child.id(), generation, "started");
+        self.child = Some(child);
+        self.state = State::Starting {
+            since: Instant::now(),
+        };
+        Ok(())
+    }
+
+    /// CLOCK_MONOTONIC of the service's last heartbeat, if any.
+    fn last_beat_ns(&self) -> Option<u64> {
+        self.heartbeat()?.get("t_ns")?.as_u64()
+    }
+
+    fn heartbeat(&self) -> Option<serde_json::Value> {
+        let dir = std::fs::read_dir(self.out.join("health")).ok()?;
+        let file = dir
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .find(|p| p.extension().is_some_and(|x| x == "json"))?;
+        serde_json::from_str(&std::fs::read_to_string(file).ok()?).ok()
+    }
+
+    fn signal(&self, sig: libc::c_int) {
+        if let Some(c) = &self.child {
+            // SAFETY: plain kill(2) on our own child's pid.
+            unsafe {
+                libc::kill(c.id() as libc::pid_t, sig);
+            }
+        }
+    }
+}
+
+fn describe(status: ExitStatus) -> String {
+    match (status.code(), status.signal()) {
+        (Some(c), _) => format!("exit code {c}"),
+        (None, Some(s)) => format!("signal {s}"),
+        _ => "unknown status".into(),
+    }
+}
+
+/// The supervisor: owns the children of one run.
+pub struct Supervisor {
+    config: Config,
+    services: Vec<Service>,
+    tx: Sender<Line>,
+    rx: Receiver<Line>,
+}
+
+impl Supervisor {
+    pub fn new(config: Config) -> Self {
+        let (tx, rx) = unbounded();
+        let services = config
+            .nodes
+            .iter()
+            .map(|n| Service {
+                args: config.command_args(n),
+                out: config.node_out(n),
+                node: n.clone(),
+                child: None,
+                generation: 0,
+                state: State::Finished,
+                failures: VecDeque::new(),
+                restarts: 0,
+                tail: Arc::new(Mutex::new(VecDeque::new())),
+            })
+            .collect();
+        Self {
+            config,
+            services,
+            tx,
+            rx,
+        }
+    }
+
+    /// Runs the pipeline until its duration passes, a signal arrives, or a service is beyond help;
+    /// always stops every child before returning.
+    pub fn run(mut self) -> Result<RunReport, Error> {
+        let start = Instant::now();
+        let outcome = match self.start_all() {
+            Ok(None) => self.watch(start),
+            Ok(Some(o)) => o,
+            Err(e) => {
+                self.stop_all();
+                return Err(e);
+            }
+        };
+        self.stop_all();
+        Ok(RunReport {
+            outcome,
+            nodes: self
+                .services
+                .iter()
+                .map(|s| NodeReport {
+                    id: s.node.id.clone(),
+                    restarts: s.restarts,
+                    heartbeat: s.heartbeat(),
+                })
+                .collect(),
+            elapsed: start.elapsed(),
+        })
+    }
+
+    /// Starts each service in order and waits for its `ready`.
+    fn start_all(&mut self) -> Result<Option<Outcome>, Error> {
+        let timeout = self.config.pipeline.ready_timeout;
+        for i in 0..self.services.len() {
+            self.services[i].spawn(i, &self.tx)?;
+            loop {
+                if r3dp_transport::shutdown::requested() {
+                    return Ok(Some(Outcome::Interrupted));
+                }
+                self.drain_lines(POLL);
+                let s = &mut self.services[i];
+                match s.state {
+                    State::Running { .. } => break,
+                    State::Starting { since } if since.elapsed() > timeout => {
+                        return Ok(Some(Outcome::Failed(format!(
+                            "{} did not signal ready within {:.0} s; its last lines:{}",
+                            s.node.id,
+                            timeout.as_secs_f64(),
+                            s.last_lines()
+                        ))));
+                    }
+                    _ => {}
+                }
+                if let Some(status) = s.child.as_mut().and_then(|c| c.try_wait().ok().flatten()) {
+                    // Let the reader threads catch the last lines.
+                    std::thread::sleep(Duration::from_millis(100));
+                    return Ok(Some(Outcome::Failed(format!(
+                        "{} exited during start-up ({}); its last lines:{}",
+                        s.node.id,
+                        describe(status),
+                        s.last_lines()
+                    ))));
+                }
+            }
+        }
+        println!("all {} services ready", self.services.len());
+        Ok(None)
+    }
+
+    fn drain_lines(&mut self, wait: Duration) {
+        let first = self.rx.recv_timeout(wait).ok();
+        for line in first.into_iter().chain(self.rx.try_iter()) {
+            let s = &mut self.services[line.service];
+            if line.generation == s.generation
+                && line.text.trim() == "ready"
+                && matches!(s.state, State::Starting { .. })
+            {
+                s.state = State::Running {
+                    since: Instant::now(),
+                };
+                tracing::info!(node = %s.node.id, generation = s.generation, "ready");
+            }
+        }
+    }
+
+    fn watch(&mut self, start: Instant) -> Outcome {
+        let duration = self.config.pipeline.duration;
+        loop {
+            if r3dp_transport::shutdown::requested() {
+                return Outcome::Interrupted;
+            }
+            if duration.is_some_and(|d| start.elapsed() >= d) {
+                return Outcome::Completed;
+            }
+            self.drain_lines(POLL);
+            let now_ns = r3dp_schemas::clock::monotonic_ns();
+            for i in 0..self.services.len() {
+                if let Some(why) = self.check(i, now_ns) {
+                    return Outcome::Failed(why);
+                }
+            }
+            if self.services.iter().all(|s| s.state == State::Finished) {
+                return Outcome::Completed;
+            }
+        }
+    }
+
+    /// Exit, hang and back-off handling of service `i`; `Some(reason)` when the run must end.
+    fn check(&mut self, i: usize, now_ns: u64) -> Option<String> {
+        let tx = self.tx.clone();
+        let s = &mut self.services[i];
+        match s.state {
+            State::Backoff { until } if Instant::now() >= until => {
+                s.restarts += 1;
+                if let Err(e) = s.spawn(i, &tx) {
+                    return Some(e.to_string());
+                }
+                return None;
+            }
+            State::Backoff { .. } | State::Finished => return None,
+            State::Starting { since } if since.elapsed() > self.config.pipeline.ready_timeout => {
+                tracing::error!(node = %s.node.id, "not ready in time after a restart; killing it");
+                s.signal(libc::SIGKILL);
+            }
+            State::Running { since } => {
+                let timeout = s.node.health_check_timeout;
+                let silent_ns = now_ns.saturating_sub(s.last_beat_ns().unwrap_or(0));
+                if since.elapsed() > timeout && silent_ns > timeout.as_nanos() as u64 {
+                    tracing::error!(
+                        node = %s.node.id,
+                        silent_s = silent_ns as f64 / 1e9,
+                        "no heartbeat within health_check_timeout: hung; killing it"
+                    );
+                    s.signal(libc::SIGKILL);
+                    if let Some(c) = s.child.as_mut() {
+                        let _ = c.wait();
+                    }
+                    return self.failed(i, "hung (no heartbeat)".into());
+                }
+            }
+            State::Starting { .. } => {}
+        }
+        let s = &mut self.services[i];
+        let status = s.child.as_mut()?.try_wait().ok().flatten()?;
+        std::thread::sleep(Duration::from_millis(50));
+        if status.success() && s.node.restart_policy != RestartPolicy::Always {
+            tracing::info!(node = %s.node.id, "finished");
+            s.state = State::Finished;
+            s.child = None;
+            return None;
+        }
+        self.failed(i, describe(status))
+    }
+
+    fn failed(&mut self, i: usize, how: String) -> Option<String> {
+        let s = &mut self.services[i];
+        s.child = None;
+        let n = &s.node;
+        if n.restart_policy == RestartPolicy::Never {
+            return Some(format!(
+                "{} stopped ({how}) and its restart_policy is never; its last lines:{}",
+                n.id,
+                s.last_lines()
+            ));
+        }
+        let now = Instant::now();
+        while s
+            .failures
+            .front()
+            .is_some_and(|&t| now.duration_since(t) > n.restart_window)
+        {
+            s.failures.pop_front();
+        }
+        s.failures.push_back(now);
+        let count = s.failures.len() as u32;
+        if count > n.max_restarts {
+            return Some(format!(
+                "{} failed {count} times within restart_window = {:.0} s ({how}), more than \
+                 max_restarts = {}; its last lines:{}",
+                n.id,
+                n.restart_window.as_secs_f64(),
+                n.max_restarts,
+                s.last_lines()
+            ));
+        }
+        let delay = n
+            .restart_delay
+            .mul_f64(2f64.powi(count as i32 - 1))
+            .min(n.max_restart_delay);
+        tracing::warn!(
+            node = %n.id,
+            how,
+            failures = count,
+            delay_s = delay.as_secs_f64(),
+            "restarting after back-off"
+        );
+        s.state = State::Backoff { until: now + delay };
+        None
+    }
+
+    /// SIGTERM to every child, SIGKILL after a grace period, reap all, clean up iceoryx2 resources.
+    fn stop_all(&mut self) {
+        for s in &self.services {
+            s.signal(libc::SIGTERM);
+        }
+        let deadline = Instant::now() + STOP_GRACE;
+        for s in &mut self.services {
+            let Some(c) = s.child.as_mut() else { continue };
+            while Instant::now() < deadline {
+                if c.try_wait().ok().flatten().is_some() {
+                    break;
+                }
+                std::thread::sleep(Duration::from_millis(10));
+            }
+            if c.try_wait().ok().flatten().is_none() {
+                tracing::warn!(node = %s.node.id, "did not stop within 1.5 s of SIGTERM; killing it");
+                let _ = c.kill();
+            }
+            let _ = c.wait();
+            s.child = None;
+        }
+        // Resources of anything that had to be killed: a node in the namespace cleans up dead ones.
+        if let Ok(ns) = r3dp_schemas::Namespace::new(&self.config.pipeline.namespace)
+            && let Ok(tp) = r3dp_transport::Transport::new(&ns, "supervisor")
+        {
+            drop(tp);
+        }
+    }
+}

@@ -1,0 +1,307 @@
+//! `r3dp up CONFIG`: restarts with back-off, giving up past `max_restarts`, hung services, SIGTERM
+//! shutdown without orphans or leftovers, and `r3dp check` on bad configs. Real processes.
+//!
+//! The service binaries are looked up next to the `r3dp` binary (`target/release/`): run these tests
+//! with `cargo test --release --workspace`, which builds every binary first.
+
+use r3dp_schemas::Namespace;
+use r3dp_tests::ChildGuard;
+use r3dp_transport::Transport;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+/// One pipeline at a time (two cores).
+static ONE: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn one() -> std::sync::MutexGuard<'static, ()> {
+    ONE.lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
+fn bin_dir() -> PathBuf {
+    // target/release/deps/<test> → target/release
+    let exe = std::env::current_exe().unwrap();
+    let dir = exe.parent().unwrap().parent().unwrap().to_owned();
+    for b in [
+        "r3dp",
+        "camera",
+        "slow-encoder",
+        "fast-encoder",
+        "fuser",
+        "policy",
+    ] {
+        assert!(
+            dir.join(b).is_file(),
+            "{} missing: run `cargo test --release --workspace` (builds every binary)",
+            dir.join(b).display()
+        );
+    }
+    dir
+}
+
+/// A config: realtime simulator pipeline, τ = 2, with extra lines per node id.
+fn config(ns: &Namespace, out: &Path, duration: f64, extra: &[(&str, &str)]) -> String {
+    let node = |id: &str, inputs: &str| {
+        let more: String = extra
+            .iter()
+            .filter(|(n, _)| *n == id)
+            .map(|(_, l)| format!("{l}\n"))
+            .collect();
+        format!(
+            "[[nodes]]\nid = \"{id}\"\npath = \"{id}\"\ninputs = [{inputs}]\nenv = {{ RAYON_NUM_THREADS = \"1\" }}\n{more}\n"
+        )
+    };
+    format!(
+        "[pipeline]\nnamespace = \"{ns}\"\ntau = 2\nduration = {duration}\nout = \"{}\"\n\
+         [pipeline.camera]\nsource = \"sim\"\n\n{}{}{}{}{}",
+        out.display(),
+        node("policy", "\"fuser/fused\""),
+        node("fuser", "\"camera/frames\", \"fast-encoder/r3df\""),
+        node("fast-encoder", "\"camera/frames\", \"slow-encoder/s3df\""),
+        node("slow-encoder", "\"camera/frames\""),
+        node("camera", "\"policy/actions\""),
+    )
+}
+
+struct Run {
+    code: Option<i32>,
+    stdout: String,
+    stderr: String,
+}
+
+fn up(text: &str, dir: &Path) -> Run {
+    let file = dir.join("pipeline.toml");
+    std::fs::write(&file, text).unwrap();
+    let out = Command::new(bin_dir().join("r3dp"))
+        .arg("up")
+        .arg(&file)
+        .output()
+        .unwrap();
+    Run {
+        code: out.status.code(),
+        stdout: String::from_utf8_lossy(&out.stdout).into_owned(),
+        stderr: String::from_utf8_lossy(&out.stderr).into_owned(),
+    }
+}
+
+/// The row of `id` in the end-of-run service table: restarts, produced.
+fn row(stdout: &str, id: &str) -> (u64, u64) {
+    let line = stdout
+        .lines()
+        .find(|l| l.split_whitespace().next() == Some(id))
+        .unwrap_or_else(|| panic!("no row for {id} in:\n{stdout}"));
+    let f: Vec<&str> = line.split_whitespace().collect();
+    (f[1].parse().unwrap(), f[2].parse().unwrap_or(0))
+}
+
+#[test]
+fn a_crashing_service_is_restarted_with_backoff_and_the_pipeline_carries_on() {
+    let _one = one();
+    let dir = tempfile::tempdir().unwrap();
+    let ns = Namespace::unique("sup-crash");
+    let text = config(
+        &ns,
+        &dir.path().join("out"),
+        9.0,
+        &[
+            ("slow-encoder", "args = [\"--fault-crash-after\", \"2\"]"),
+            ("slow-encoder", "restart_delay = 0.2\nmax_restarts = 20"),
+        ],
+    );
+    let r = up(&text, dir.path());
+    assert_eq!(
+        r.code,
+        Some(0),
+        "stdout:\n{}\nstderr:\n{}",
+        r.stdout,
+        r.stderr
+    );
+    let (restarts, _) = row(&r.stdout, "slow-encoder");
+    assert!(
+        restarts >= 2,
+        "slow encoder restarted {restarts} times:\n{}",
+        r.stdout
+    );
+    // Doubling back-off: 0.2 s, then 0.4 s.
+    assert!(
+        r.stderr.contains("delay_s=0.2") && r.stderr.contains("delay_s=0.4"),
+        "{}",
+        r.stderr
+    );
+    // The fast path kept producing meanwhile: ~80 frames at 10 Hz in 9 s.
+    let (_, chunks) = row(&r.stdout, "policy");
+    assert!(
+        chunks >= 50,
+        "policy produced {chunks} chunks:\n{}",
+        r.stdout
+    );
+    assert!(
+        Transport::leftovers(&ns).is_empty(),
+        "{:?}",
+        Transport::leftovers(&ns)
+    );
+}
+
+#[test]
+fn past_max_restarts_the_supervisor_stops_everything_and_says_why() {
+    let _one = one();
+    let dir = tempfile::tempdir().unwrap();
+    let ns = Namespace::unique("sup-give-up");
+    let text = config(
+        &ns,
+        &dir.path().join("out"),
+        60.0,
+        &[
+            ("fuser", "args = [\"--fault-crash-after\", \"3\"]"),
+            ("fuser", "restart_delay = 0.1\nmax_restarts = 2"),
+        ],
+    );
+    let t0 = Instant::now();
+    let r = up(&text, dir.path());
+    assert_eq!(
+        r.code,
+        Some(1),
+        "stdout:\n{}\nstderr:\n{}",
+        r.stdout,
+        r.stderr
+    );
+    assert!(
+        t0.elapsed() < Duration::from_secs(50),
+        "gave up long before the 60 s duration"
+    );
+    assert!(
+        r.stderr.contains("fuser failed 3 times") && r.stderr.contains("max_restarts = 2"),
+        "{}",
+        r.stderr
+    );
+    assert_eq!(row(&r.stdout, "fuser").0, 2);
+}
+
+#[test]
+fn a_hung_service_is_killed_and_restarted_after_health_check_timeout() {
+    let _one = one();
+    let dir = tempfile::tempdir().unwrap();
+    let ns = Namespace::unique("sup-hang");
+    let text = config(
+        &ns,
+        &dir.path().join("out"),
+        9.0,
+        &[
+            ("fast-encoder", "args = [\"--fault-hang-after\", \"15\"]"),
+            (
+                "fast-encoder",
+                "health_check_timeout = 1.5\nrestart_delay = 0.2",
+            ),
+        ],
+    );
+    let r = up(&text, dir.path());
+    assert_eq!(
+        r.code,
+        Some(0),
+        "stdout:\n{}\nstderr:\n{}",
+        r.stdout,
+        r.stderr
+    );
+    assert!(r.stderr.contains("hung"), "{}", r.stderr);
+    let (restarts, _) = row(&r.stdout, "fast-encoder");
+    assert!(restarts >= 1, "{}", r.stdout);
+}
+
+#[test]
+fn sigterm_stops_every_child_within_two_seconds_and_leaves_nothing_behind() {
+    let _one = one();
+    let dir = tempfile::tempdir().unwrap();
+    let ns = Namespace::unique("sup-term");
+    let out = dir.path().join("out");
+    let file = dir.path().join("pipeline.toml");
+    std::fs::write(&file, config(&ns, &out, 0.0, &[])).unwrap();
+    let mut cmd = Command::new(bin_dir().join("r3dp"));
+    cmd.arg("up").arg(&file);
+    let mut sup = ChildGuard::spawn(cmd);
+    sup.wait_for_line("all 5 services ready", Duration::from_secs(120));
+    std::thread::sleep(Duration::from_secs(2));
+    // The children's pids, from their heartbeats.
+    let pids: Vec<i32> = ["camera", "slow-encoder", "fast-encoder", "fuser", "policy"]
+        .iter()
+        .map(|id| {
+            let health = out.join(id).join("health");
+            let f = std::fs::read_dir(&health)
+                .unwrap()
+                .next()
+                .unwrap()
+                .unwrap()
+                .path();
+            let v: serde_json::Value =
+                serde_json::from_str(&std::fs::read_to_string(f).unwrap()).unwrap();
+            v["pid"].as_i64().unwrap() as i32
+        })
+        .collect();
+    let t0 = Instant::now();
+    sup.signal(libc::SIGTERM);
+    let status = sup
+        .wait_timeout(Duration::from_secs(4))
+        .expect("supervisor still running 4 s after SIGTERM");
+    assert!(status.success(), "{status:?}");
+    assert!(
+        t0.elapsed() < Duration::from_millis(2500),
+        "took {:?}",
+        t0.elapsed()
+    );
+    for pid in pids {
+        // SAFETY: signal 0 only probes whether the pid exists.
+        let alive = unsafe { libc::kill(pid, 0) } == 0;
+        assert!(!alive, "child {pid} outlived the supervisor");
+    }
+    assert!(
+        Transport::leftovers(&ns).is_empty(),
+        "{:?}",
+        Transport::leftovers(&ns)
+    );
+    let report = sup.rest_of_stdout();
+    assert!(
+        report.contains("p99") && report.contains("fast_encoder.end_to_end"),
+        "{report}"
+    );
+}
+
+#[test]
+fn check_reports_file_line_and_key_and_exits_2() {
+    let dir = tempfile::tempdir().unwrap();
+    let ns = Namespace::unique("sup-check");
+    let good = config(&ns, &dir.path().join("out"), 1.0, &[]);
+    let file = dir.path().join("good.toml");
+    std::fs::write(&file, &good).unwrap();
+    let r = Command::new(bin_dir().join("r3dp"))
+        .arg("check")
+        .arg(&file)
+        .output()
+        .unwrap();
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    assert!(
+        String::from_utf8_lossy(&r.stdout)
+            .contains("policy → fuser → fast-encoder → slow-encoder → camera")
+    );
+
+    let bad = good.replace("tau = 2", "tau = 0");
+    let file = dir.path().join("bad.toml");
+    std::fs::write(&file, &bad).unwrap();
+    let r = Command::new(bin_dir().join("r3dp"))
+        .arg("check")
+        .arg(&file)
+        .output()
+        .unwrap();
+    assert_eq!(r.status.code(), Some(2));
+    let e = String::from_utf8_lossy(&r.stderr);
+    assert!(
+        e.contains("bad.toml:3: pipeline.tau: τ must be at least 1"),
+        "{e}"
+    );
+    // `up` refuses it the same way, starting nothing.
+    let r = Command::new(bin_dir().join("r3dp"))
+        .arg("up")
+        .arg(&file)
+        .output()
+        .unwrap();
+    assert_eq!(r.status.code(), Some(2));
+}
