@@ -25,6 +25,9 @@ enum Cmd {
     /// Launch the pipeline from a config (default: the embedded simulator pipeline), supervise it,
     /// and print the per-stage latency table when it ends.
     Up(up_cmd::UpArgs),
+    /// Replay a recorded session through the pipeline (lockstep) and compare every stage's outputs
+    /// with the recording.
+    Replay(up_cmd::ReplayArgs),
     /// Validate a pipeline config without starting anything.
     Check(up_cmd::CheckArgs),
     /// The transport demo: a synthetic two-view camera process streams frames through iceoryx2
@@ -67,6 +70,10 @@ fn main() {
             Err(e) => Err(e),
         },
         Cmd::Check(a) => std::process::exit(up_cmd::check(a)),
+        Cmd::Replay(a) => match up_cmd::replay(a) {
+            Ok(code) => std::process::exit(code),
+            Err(e) => Err(e),
+        },
         Cmd::Demo(a) => demo::run(a),
         Cmd::DemoCamera(a) => demo::camera(a),
         Cmd::Record(a) => sim_cmd::record(a),

@@ -23,6 +23,13 @@ pub struct UpArgs {
     /// Key-frame period τ, overriding the config's.
     #[arg(long)]
     tau: Option<u64>,
+    /// Record every wire message of the run to this MCAP session file (for `r3dp replay`); the run
+    /// ends when the camera is done and every frame's chunk is recorded (or at `duration`).
+    #[arg(long)]
+    record: Option<PathBuf>,
+    /// With --record: store S3DF / R3DF as digests (hash + strided sketch) instead of full tensors.
+    #[arg(long, requires = "record")]
+    record_digests: bool,
 }
 
 /// Exit code for configuration errors.
@@ -44,6 +51,16 @@ fn load(path: Option<&Path>) -> Result<Config, ConfigError> {
 
 /// Returns the process exit code.
 pub fn up(a: UpArgs) -> Result<i32> {
+    if a.record.is_some() && a.tau.is_some() {
+        eprintln!(
+            "error: --tau with --record: put τ in the config, which the session embeds for replay"
+        );
+        return Ok(USAGE);
+    }
+    let text = match &a.config {
+        Some(p) => std::fs::read_to_string(p).unwrap_or_default(),
+        None => r3dp_supervisor::DEFAULT_CONFIG.to_owned(),
+    };
     let mut config = match load(a.config.as_deref()) {
         Ok(c) => c,
         Err(e) => {
@@ -91,7 +108,16 @@ pub fn up(a: UpArgs) -> Result<i32> {
         )),
         p.out.display()
     );
-    let run = Supervisor::new(config.clone()).run()?;
+    let run = match &a.record {
+        Some(path) => {
+            config.pipeline.extra_frame_readers = 1;
+            let (run, file) =
+                r3dp_supervisor::replay::run_recorded(&config, &text, path, a.record_digests)?;
+            println!("session recorded to {}", file.display());
+            run
+        }
+        None => Supervisor::new(config.clone()).run()?,
+    };
     println!("{}", r3dp_supervisor::report(&config, &run)?);
     Ok(match run.outcome {
         Outcome::Completed => 0,
@@ -133,4 +159,101 @@ pub fn check(a: CheckArgs) -> i32 {
             USAGE
         }
     }
+}
+
+#[derive(clap::Args)]
+pub struct ReplayArgs {
+    /// Session recorded with `r3dp up … --record`.
+    session: PathBuf,
+    /// Exit non-zero when the replay differs from the recording.
+    #[arg(long)]
+    check: bool,
+    /// Per-stage tolerance instead of bit-exact: `STAGE=MAX_ABS,MIN_COSINE` (stages: s3df, r3df,
+    /// fused, actions), e.g. `--tolerance actions=1e-5,0.99999`.
+    #[arg(long, value_parser = parse_tolerance)]
+    tolerance: Vec<(String, Tolerance)>,
+    /// Rewrite SESSION with this replay's outputs (deliberately; never automatic).
+    #[arg(long)]
+    bless: bool,
+    /// Replay with another τ (to see a check fail).
+    #[arg(long)]
+    tau: Option<u64>,
+    /// Replay with another weight seed (to see a check fail).
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Working folder for the replay's run and session (default: a temporary folder).
+    #[arg(long)]
+    work: Option<PathBuf>,
+}
+
+use r3dp_supervisor::session::Tolerance;
+
+fn parse_tolerance(s: &str) -> Result<(String, Tolerance), String> {
+    let bad = || format!("{s:?}: expected STAGE=MAX_ABS,MIN_COSINE, e.g. actions=1e-5,0.9999");
+    let (stage, rest) = s.split_once('=').ok_or_else(bad)?;
+    if !r3dp_supervisor::session::STAGES.contains(&stage) {
+        return Err(format!(
+            "{stage:?}: unknown stage; the stages are {}",
+            r3dp_supervisor::session::STAGES.join(", ")
+        ));
+    }
+    let (a, c) = rest.split_once(',').ok_or_else(bad)?;
+    let max_abs: f64 = a.parse().map_err(|_| bad())?;
+    let min_cosine: f64 = c.parse().map_err(|_| bad())?;
+    Ok((
+        stage.to_owned(),
+        Tolerance {
+            max_abs,
+            min_cosine,
+        },
+    ))
+}
+
+/// Returns the exit code: 0 equal (or not --check), 1 divergent.
+pub fn replay(a: ReplayArgs) -> Result<i32> {
+    r3dp_transport::shutdown::install()?;
+    let tmp;
+    let work = match &a.work {
+        Some(w) => w.clone(),
+        None => {
+            tmp = std::env::temp_dir().join(format!("r3dp-replay-{}", std::process::id()));
+            tmp
+        }
+    };
+    let overrides = r3dp_supervisor::replay::Overrides {
+        tau: a.tau,
+        seed: a.seed,
+    };
+    let tolerance = a.tolerance.iter().cloned().collect();
+    let r = r3dp_supervisor::replay::check(&a.session, &work, &overrides, &tolerance)?;
+    let c = &r.comparison;
+    println!("replayed {} frames of {}", r.frames, a.session.display());
+    for (stage, n) in &c.compared {
+        println!(
+            "  {stage:<8} {n:>5} messages compared, max |Δ| {:.3e}",
+            c.max_abs.get(stage).copied().unwrap_or(0.0)
+        );
+    }
+    let code = match &c.first_divergence {
+        None => {
+            println!("identical: every stage matches the recording");
+            0
+        }
+        Some(d) => {
+            println!("DIVERGED — first divergence: {d}");
+            i32::from(a.check)
+        }
+    };
+    if a.bless {
+        let dest = &a.session;
+        let partial = dest.with_extension("mcap.partial");
+        std::fs::copy(&r.session, &partial)?;
+        std::fs::rename(&partial, dest)?;
+        println!("blessed: {} rewritten from this replay", dest.display());
+        return Ok(0);
+    }
+    if a.work.is_none() {
+        let _ = std::fs::remove_dir_all(&work);
+    }
+    Ok(code)
 }

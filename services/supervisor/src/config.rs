@@ -251,6 +251,8 @@ pub struct Pipeline {
     pub out: PathBuf,
     pub ready_timeout: Duration,
     pub camera: Camera,
+    /// Frame readers outside the config (a session recorder), for the camera's subscriber wait.
+    pub extra_frame_readers: usize,
 }
 
 /// One service, checked.
@@ -619,6 +621,7 @@ pub fn parse(file: &str, text: &str, resolver: &Resolver) -> Result<Config, Conf
                 replay,
                 speed: cam.speed,
             },
+            extra_frame_readers: 0,
         },
         nodes,
     })
@@ -725,7 +728,8 @@ impl Config {
                 .nodes
                 .iter()
                 .filter(|n| n.inputs.iter().any(|i| i == &format!("{}/frames", node.id)))
-                .count();
+                .count()
+                + p.extra_frame_readers;
             let c = &p.camera;
             let source = match c.source {
                 Source::Sim => "sim",

@@ -3,10 +3,12 @@
 //! turns SIGINT/SIGTERM into a clean shutdown of every child, and reports per-stage latency.
 
 pub mod config;
+pub mod replay;
 mod run;
+pub mod session;
 
 pub use config::{Config, ConfigError};
-pub use run::{Error, NodeReport, Outcome, RunReport, Supervisor};
+pub use run::{Error, NodeReport, Outcome, RunReport, Status, Supervisor};
 
 use r3dp_telemetry::Histograms;
 use std::fmt::Write as _;

@@ -33,6 +33,13 @@ pub enum Error {
     },
 }
 
+/// What a stop condition can look at.
+#[derive(Debug, Clone, Copy)]
+pub struct Status {
+    /// The camera exited on its own (its `--frames` or its replay are done).
+    pub camera_finished: bool,
+}
+
 /// How a run ended.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Outcome {
@@ -254,10 +261,15 @@ impl Supervisor {
 
     /// Runs the pipeline until its duration passes, a signal arrives, or a service is beyond help;
     /// always stops every child before returning.
-    pub fn run(mut self) -> Result<RunReport, Error> {
+    pub fn run(self) -> Result<RunReport, Error> {
+        self.run_until(|_| false)
+    }
+
+    /// As [`Supervisor::run`], also ending (as completed) once `done` says so.
+    pub fn run_until(mut self, mut done: impl FnMut(&Status) -> bool) -> Result<RunReport, Error> {
         let start = Instant::now();
         let outcome = match self.start_all() {
-            Ok(None) => self.watch(start),
+            Ok(None) => self.watch(start, &mut done),
             Ok(Some(o)) => o,
             Err(e) => {
                 self.stop_all();
@@ -335,9 +347,17 @@ impl Supervisor {
         }
     }
 
-    fn watch(&mut self, start: Instant) -> Outcome {
+    fn watch(&mut self, start: Instant, done: &mut dyn FnMut(&Status) -> bool) -> Outcome {
         let duration = self.config.pipeline.duration;
         loop {
+            let status = Status {
+                camera_finished: self.services.iter().any(|s| {
+                    s.node.stage == crate::config::StageKind::Camera && s.state == State::Finished
+                }),
+            };
+            if done(&status) {
+                return Outcome::Completed;
+            }
             if r3dp_transport::shutdown::requested() {
                 return Outcome::Interrupted;
             }

@@ -1,0 +1,145 @@
+//! `r3dp replay SESSION --check`: re-run the recorded pipeline in lockstep from the session's camera
+//! messages and compare every stage's outputs with the recorded ones.
+
+use crate::config::{self, Camera, Config, Mode, Resolver, Source};
+use crate::session::{self, Comparison, Recorder, Session, SessionInfo, Tolerance};
+use crate::{Outcome, Supervisor};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::Ordering;
+use std::time::Duration;
+
+/// Replay errors.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    #[error(transparent)]
+    Session(#[from] session::Error),
+    #[error("the session's embedded config: {0}")]
+    Config(#[from] config::ConfigError),
+    #[error(transparent)]
+    Run(#[from] crate::Error),
+    #[error(
+        "{path}: recorded in {mode} mode; only lockstep and naive sessions replay deterministically"
+    )]
+    NotDeterministic { path: PathBuf, mode: String },
+    #[error("the replayed pipeline did not finish: {0}")]
+    Failed(String),
+    #[error(transparent)]
+    Schema(#[from] r3dp_schemas::SchemaError),
+}
+
+/// Changes to the recorded pipeline (to show that a check catches them).
+#[derive(Debug, Clone, Default)]
+pub struct Overrides {
+    pub tau: Option<u64>,
+    pub seed: Option<u64>,
+}
+
+/// A finished replay: its own session file and the comparison.
+pub struct Replayed {
+    pub session: PathBuf,
+    pub comparison: Comparison,
+    pub frames: usize,
+}
+
+/// The config a session embeds, rebuilt to replay it: camera from the session itself, as fast as the
+/// pipeline takes frames, in a fresh namespace, writing under `out`.
+pub fn replay_config(s: &Session, out: &Path, o: &Overrides) -> Result<Config, Error> {
+    let cwd = std::env::current_dir().unwrap_or_else(|_| PathBuf::from("."));
+    let mut c = config::parse(
+        &format!("{} (embedded config)", s.path.display()),
+        &s.config,
+        &Resolver::standard(&cwd),
+    )?;
+    if !matches!(c.pipeline.mode, Mode::Lockstep | Mode::Naive) {
+        return Err(Error::NotDeterministic {
+            path: s.path.clone(),
+            mode: s.mode.clone(),
+        });
+    }
+    let p = &mut c.pipeline;
+    p.namespace = r3dp_schemas::Namespace::unique("replay").to_string();
+    p.out = out.to_owned();
+    p.duration = Some(Duration::from_secs(900));
+    p.camera = Camera {
+        source: Source::Replay,
+        task: p.camera.task.clone(),
+        sim_seed: 0,
+        replay: Some(s.path.clone()),
+        speed: 0.0,
+    };
+    p.extra_frame_readers = 1;
+    if let Some(t) = o.tau {
+        p.tau = t;
+    }
+    if let Some(seed) = o.seed {
+        p.seed = seed;
+    }
+    // The recording run may have bounded the camera; the replay plays the whole session.
+    for n in &mut c.nodes {
+        if n.stage == config::StageKind::Camera {
+            strip_flag(&mut n.args, "--frames");
+        }
+    }
+    Ok(c)
+}
+
+fn strip_flag(args: &mut Vec<String>, flag: &str) {
+    if let Some(i) = args.iter().position(|a| a == flag) {
+        args.drain(i..(i + 2).min(args.len()));
+    }
+}
+
+/// Records `config`'s run to `path` while it runs; the run ends when the camera is done and every
+/// frame it sent has its action chunk recorded.
+pub fn run_recorded(
+    config: &Config,
+    config_text: &str,
+    path: &Path,
+    digests: bool,
+) -> Result<(crate::RunReport, PathBuf), Error> {
+    let ns = r3dp_schemas::Namespace::new(&config.pipeline.namespace)?;
+    let lossless = config.pipeline.mode != Mode::Realtime;
+    let rec = Recorder::start(
+        &ns,
+        path,
+        SessionInfo {
+            config: config_text.to_owned(),
+            mode: config.pipeline.mode.as_str().to_owned(),
+            tau: config.pipeline.tau,
+            digests,
+        },
+        lossless,
+    )?;
+    let progress = rec.progress.clone();
+    let run = Supervisor::new(config.clone()).run_until(|st| {
+        let frames = progress.frames.load(Ordering::Relaxed);
+        st.camera_finished && frames > 0 && progress.actions.load(Ordering::Relaxed) >= frames
+    });
+    let file = rec.finish()?;
+    Ok((run?, file))
+}
+
+/// Replays `session` and compares.
+pub fn check(
+    session: &Path,
+    work: &Path,
+    o: &Overrides,
+    tolerance: &BTreeMap<String, Tolerance>,
+) -> Result<Replayed, Error> {
+    let recorded = Session::read(session)?;
+    let config = replay_config(&recorded, &work.join("run"), o)?;
+    let new_path = work.join("replay.mcap");
+    // The replay's own session embeds the *recorded* config, so blessing it keeps the recipe.
+    let (run, file) = run_recorded(&config, &recorded.config, &new_path, recorded.digests)?;
+    if let Outcome::Failed(why) = run.outcome {
+        return Err(Error::Failed(why));
+    }
+    let replay = Session::read(&file)?;
+    let comparison = session::compare(&recorded, &replay, tolerance)?;
+    Ok(Replayed {
+        session: file,
+        comparison,
+        frames: recorded.frame_count(),
+    })
+}

@@ -1,0 +1,202 @@
+//! Replay-driven regression tests: the golden sessions under `tests/data/golden` replay bit-exact
+//! through the real pipeline; a changed τ or weight seed is caught with the first divergent stage and
+//! frame; bad session files are clear errors; `--bless` rewrites a golden only when asked.
+//!
+//! Binaries are looked up in `target/release/` (run with `cargo test --release --workspace`).
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+static ONE: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn one() -> std::sync::MutexGuard<'static, ()> {
+    ONE.lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
+fn r3dp() -> PathBuf {
+    let exe = std::env::current_exe().unwrap();
+    let dir = exe.parent().unwrap().parent().unwrap();
+    for b in [
+        "r3dp",
+        "camera",
+        "slow-encoder",
+        "fast-encoder",
+        "fuser",
+        "policy",
+    ] {
+        assert!(
+            dir.join(b).is_file(),
+            "{} missing: run `cargo test --release --workspace` (builds every binary)",
+            dir.join(b).display()
+        );
+    }
+    dir.join("r3dp")
+}
+
+fn golden_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("data/golden")
+}
+
+fn goldens() -> Vec<PathBuf> {
+    let mut v: Vec<_> = std::fs::read_dir(golden_dir())
+        .unwrap()
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
+        .collect();
+    v.sort();
+    assert!(
+        !v.is_empty(),
+        "no golden sessions in {}",
+        golden_dir().display()
+    );
+    v
+}
+
+fn replay(session: &Path, extra: &[&str]) -> Output {
+    Command::new(r3dp())
+        .arg("replay")
+        .arg(session)
+        .arg("--check")
+        .args(extra)
+        .output()
+        .unwrap()
+}
+
+fn text(o: &Output) -> String {
+    format!(
+        "status {:?}\nstdout:\n{}\nstderr:\n{}",
+        o.status,
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    )
+}
+
+#[test]
+fn golden_sessions_replay_bit_exact() {
+    let _one = one();
+    for g in goldens() {
+        let o = replay(&g, &[]);
+        assert!(o.status.success(), "{}: {}", g.display(), text(&o));
+        assert!(
+            String::from_utf8_lossy(&o.stdout).contains("identical"),
+            "{}",
+            text(&o)
+        );
+    }
+}
+
+#[test]
+fn a_changed_tau_or_weight_seed_fails_naming_the_first_divergent_stage_and_frame() {
+    let _one = one();
+    let g = &goldens()[0];
+    let o = replay(g, &["--tau", "4"]);
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+    assert!(
+        String::from_utf8_lossy(&o.stdout).contains(
+            "first divergence: stage s3df, frame 2: recorded 1 message(s), replay produced 0"
+        ),
+        "{}",
+        text(&o)
+    );
+    let o = replay(g, &["--seed", "8"]);
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        out.contains("first divergence: stage s3df, frame 0: not bit-exact: max |Δ| = "),
+        "{}",
+        text(&o)
+    );
+}
+
+#[test]
+fn a_fresh_recording_with_full_tensors_replays_bit_exact() {
+    let _one = one();
+    let dir = tempfile::tempdir().unwrap();
+    let session = dir.path().join("fresh.mcap");
+    let ns = r3dp_schemas::Namespace::unique("rec-fresh");
+    let o = Command::new(r3dp())
+        .arg("up")
+        .arg(golden_dir().join("pipeline.toml"))
+        .args(["--namespace", ns.as_str(), "--out"])
+        .arg(dir.path().join("run"))
+        .arg("--record")
+        .arg(&session)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    let o = replay(&session, &[]);
+    assert!(o.status.success(), "{}", text(&o));
+    // Full tensors: a tolerance check passes with a zero tolerance too, and reports the stages.
+    let o = replay(
+        &session,
+        &[
+            "--tolerance",
+            "r3df=0,1",
+            "--tolerance",
+            "actions=1e-6,0.999999",
+        ],
+    );
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(
+        String::from_utf8_lossy(&o.stdout).contains("r3df"),
+        "{}",
+        text(&o)
+    );
+}
+
+#[test]
+fn bless_rewrites_a_golden_only_when_asked() {
+    let _one = one();
+    let dir = tempfile::tempdir().unwrap();
+    let copy = dir.path().join("g.mcap");
+    std::fs::copy(&goldens()[0], &copy).unwrap();
+    // A failing check does not touch the file.
+    let before = std::fs::read(&copy).unwrap();
+    assert_eq!(replay(&copy, &["--seed", "8"]).status.code(), Some(1));
+    assert_eq!(
+        std::fs::read(&copy).unwrap(),
+        before,
+        "a check never rewrites its session"
+    );
+    // --bless does: afterwards the new weights match and the old ones diverge.
+    let o = replay(&copy, &["--seed", "8", "--bless"]);
+    assert!(o.status.success(), "{}", text(&o));
+    let o = replay(&copy, &["--seed", "8"]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert_eq!(replay(&copy, &[]).status.code(), Some(1));
+}
+
+#[test]
+fn truncated_or_corrupt_sessions_are_clear_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let bytes = std::fs::read(&goldens()[0]).unwrap();
+    let cut = dir.path().join("cut.mcap");
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+    let o = replay(&cut, &[]);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && e.contains("cut.mcap") && e.contains("truncated"),
+        "{}",
+        text(&o)
+    );
+    assert!(!e.contains("panicked"), "{}", text(&o));
+    let mut bad = bytes.clone();
+    bad[0] = b'X';
+    let junk = dir.path().join("junk.mcap");
+    std::fs::write(&junk, &bad).unwrap();
+    let o = replay(&junk, &[]);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && e.contains("junk.mcap") && e.contains("byte offset 0"),
+        "{}",
+        text(&o)
+    );
+    let o = replay(&goldens()[0], &["--tolerance", "vibes=1,1"]);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && e.contains("s3df, r3df"),
+        "{}",
+        text(&o)
+    );
+}
