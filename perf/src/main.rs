@@ -9,6 +9,7 @@
 //! `read_exact` has copied the last byte. Results come from HDR histograms.
 
 mod models;
+mod pipeline;
 mod sim;
 mod transport;
 mod vggt;
@@ -32,6 +33,9 @@ enum Cmd {
     Models(models::Args),
     /// VGGT forward latency, effective GFLOP/s against measured matmul GFLOP/s, and peak RSS.
     Vggt(vggt::Args),
+    /// The real pipeline through the supervisor: naive vs R3DP at each τ, obs-encoder and action
+    /// latency from HDR histograms.
+    Pipeline(pipeline::Args),
     /// Simulator steps/s (physics + both views) and scripted-expert success rates.
     Sim(sim::Args),
     /// Print the per-stage table of histogram files written by the services (`<out>/<stage>.json`),
@@ -71,6 +75,7 @@ fn main() {
         Cmd::Models(a) => models::run(a),
         Cmd::Vggt(a) => vggt::run(a),
         Cmd::Sim(a) => sim::run(a),
+        Cmd::Pipeline(a) => pipeline::run(a),
         Cmd::Summary { files } => summary(&files),
         Cmd::TransportRx(a) => transport::rx(a),
     };
