@@ -1,8 +1,44 @@
 //! Helpers for the workspace integration tests: child processes that never outlive a test.
 
 use std::io::{BufRead, BufReader};
+use std::path::PathBuf;
 use std::process::{Child, ChildStdout, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
+
+/// The folder with the workspace's binaries (`target/release/`, beside the test's `deps/`), checked
+/// to hold `r3dp` and the five services: run the tests with `cargo test --release --workspace`, which
+/// builds every binary first.
+pub fn bin_dir() -> PathBuf {
+    let exe = std::env::current_exe().expect("test executable path");
+    let dir = exe
+        .parent()
+        .and_then(|d| d.parent())
+        .expect("target/<profile>/deps/<test>")
+        .to_owned();
+    for b in [
+        "r3dp",
+        "camera",
+        "slow-encoder",
+        "fast-encoder",
+        "fuser",
+        "policy",
+    ] {
+        assert!(
+            dir.join(b).is_file(),
+            "{} missing: run `cargo test --release --workspace` (builds every binary)",
+            dir.join(b).display()
+        );
+    }
+    dir
+}
+
+/// Serialises the tests that run a whole pipeline: two cores cannot run several side by side without
+/// every realtime stage starving, a property of the machine, not of the code under test.
+pub fn one_pipeline() -> std::sync::MutexGuard<'static, ()> {
+    static ONE: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    ONE.lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+}
 
 /// A child process stopped and reaped when dropped, so a failing test leaves no orphan: SIGTERM first
 /// (so it can release its shared memory), SIGKILL after 2 s.

@@ -7,31 +7,8 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-static ONE: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-fn one() -> std::sync::MutexGuard<'static, ()> {
-    ONE.lock()
-        .unwrap_or_else(std::sync::PoisonError::into_inner)
-}
-
 fn r3dp() -> PathBuf {
-    let exe = std::env::current_exe().unwrap();
-    let dir = exe.parent().unwrap().parent().unwrap();
-    for b in [
-        "r3dp",
-        "camera",
-        "slow-encoder",
-        "fast-encoder",
-        "fuser",
-        "policy",
-    ] {
-        assert!(
-            dir.join(b).is_file(),
-            "{} missing: run `cargo test --release --workspace` (builds every binary)",
-            dir.join(b).display()
-        );
-    }
-    dir.join("r3dp")
+    r3dp_tests::bin_dir().join("r3dp")
 }
 
 fn golden_dir() -> PathBuf {
@@ -74,7 +51,7 @@ fn text(o: &Output) -> String {
 
 #[test]
 fn golden_sessions_replay_bit_exact() {
-    let _one = one();
+    let _one = r3dp_tests::one_pipeline();
     for g in goldens() {
         let o = replay(&g, &[]);
         assert!(o.status.success(), "{}: {}", g.display(), text(&o));
@@ -88,7 +65,7 @@ fn golden_sessions_replay_bit_exact() {
 
 #[test]
 fn a_changed_tau_or_weight_seed_fails_naming_the_first_divergent_stage_and_frame() {
-    let _one = one();
+    let _one = r3dp_tests::one_pipeline();
     let g = &goldens()[0];
     let o = replay(g, &["--tau", "4"]);
     assert_eq!(o.status.code(), Some(1), "{}", text(&o));
@@ -111,7 +88,7 @@ fn a_changed_tau_or_weight_seed_fails_naming_the_first_divergent_stage_and_frame
 
 #[test]
 fn a_fresh_recording_with_full_tensors_replays_bit_exact() {
-    let _one = one();
+    let _one = r3dp_tests::one_pipeline();
     let dir = tempfile::tempdir().unwrap();
     let session = dir.path().join("fresh.mcap");
     let ns = r3dp_schemas::Namespace::unique("rec-fresh");
@@ -147,7 +124,7 @@ fn a_fresh_recording_with_full_tensors_replays_bit_exact() {
 
 #[test]
 fn bless_rewrites_a_golden_only_when_asked() {
-    let _one = one();
+    let _one = r3dp_tests::one_pipeline();
     let dir = tempfile::tempdir().unwrap();
     let copy = dir.path().join("g.mcap");
     std::fs::copy(&goldens()[0], &copy).unwrap();

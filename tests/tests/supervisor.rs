@@ -7,38 +7,9 @@
 use r3dp_schemas::Namespace;
 use r3dp_tests::ChildGuard;
 use r3dp_transport::Transport;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 use std::time::{Duration, Instant};
-
-/// One pipeline at a time (two cores).
-static ONE: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-fn one() -> std::sync::MutexGuard<'static, ()> {
-    ONE.lock()
-        .unwrap_or_else(std::sync::PoisonError::into_inner)
-}
-
-fn bin_dir() -> PathBuf {
-    // target/release/deps/<test> → target/release
-    let exe = std::env::current_exe().unwrap();
-    let dir = exe.parent().unwrap().parent().unwrap().to_owned();
-    for b in [
-        "r3dp",
-        "camera",
-        "slow-encoder",
-        "fast-encoder",
-        "fuser",
-        "policy",
-    ] {
-        assert!(
-            dir.join(b).is_file(),
-            "{} missing: run `cargo test --release --workspace` (builds every binary)",
-            dir.join(b).display()
-        );
-    }
-    dir
-}
 
 /// A config: realtime simulator pipeline, τ = 2, with extra lines per node id.
 fn config(ns: &Namespace, out: &Path, duration: f64, extra: &[(&str, &str)]) -> String {
@@ -73,7 +44,7 @@ struct Run {
 fn up(text: &str, dir: &Path) -> Run {
     let file = dir.join("pipeline.toml");
     std::fs::write(&file, text).unwrap();
-    let out = Command::new(bin_dir().join("r3dp"))
+    let out = Command::new(r3dp_tests::bin_dir().join("r3dp"))
         .arg("up")
         .arg(&file)
         .output()
@@ -97,7 +68,7 @@ fn row(stdout: &str, id: &str) -> (u64, u64) {
 
 #[test]
 fn a_crashing_service_is_restarted_with_backoff_and_the_pipeline_carries_on() {
-    let _one = one();
+    let _one = r3dp_tests::one_pipeline();
     let dir = tempfile::tempdir().unwrap();
     let ns = Namespace::unique("sup-crash");
     let text = config(
@@ -145,7 +116,7 @@ fn a_crashing_service_is_restarted_with_backoff_and_the_pipeline_carries_on() {
 
 #[test]
 fn past_max_restarts_the_supervisor_stops_everything_and_says_why() {
-    let _one = one();
+    let _one = r3dp_tests::one_pipeline();
     let dir = tempfile::tempdir().unwrap();
     let ns = Namespace::unique("sup-give-up");
     let text = config(
@@ -180,7 +151,7 @@ fn past_max_restarts_the_supervisor_stops_everything_and_says_why() {
 
 #[test]
 fn a_hung_service_is_killed_and_restarted_after_health_check_timeout() {
-    let _one = one();
+    let _one = r3dp_tests::one_pipeline();
     let dir = tempfile::tempdir().unwrap();
     let ns = Namespace::unique("sup-hang");
     let text = config(
@@ -210,13 +181,13 @@ fn a_hung_service_is_killed_and_restarted_after_health_check_timeout() {
 
 #[test]
 fn sigterm_stops_every_child_within_two_seconds_and_leaves_nothing_behind() {
-    let _one = one();
+    let _one = r3dp_tests::one_pipeline();
     let dir = tempfile::tempdir().unwrap();
     let ns = Namespace::unique("sup-term");
     let out = dir.path().join("out");
     let file = dir.path().join("pipeline.toml");
     std::fs::write(&file, config(&ns, &out, 0.0, &[])).unwrap();
-    let mut cmd = Command::new(bin_dir().join("r3dp"));
+    let mut cmd = Command::new(r3dp_tests::bin_dir().join("r3dp"));
     cmd.arg("up").arg(&file);
     let mut sup = ChildGuard::spawn(cmd);
     sup.wait_for_line("all 5 services ready", Duration::from_secs(120));
@@ -272,7 +243,7 @@ fn check_reports_file_line_and_key_and_exits_2() {
     let good = config(&ns, &dir.path().join("out"), 1.0, &[]);
     let file = dir.path().join("good.toml");
     std::fs::write(&file, &good).unwrap();
-    let r = Command::new(bin_dir().join("r3dp"))
+    let r = Command::new(r3dp_tests::bin_dir().join("r3dp"))
         .arg("check")
         .arg(&file)
         .output()
@@ -286,7 +257,7 @@ fn check_reports_file_line_and_key_and_exits_2() {
     let bad = good.replace("tau = 2", "tau = 0");
     let file = dir.path().join("bad.toml");
     std::fs::write(&file, &bad).unwrap();
-    let r = Command::new(bin_dir().join("r3dp"))
+    let r = Command::new(r3dp_tests::bin_dir().join("r3dp"))
         .arg("check")
         .arg(&file)
         .output()
@@ -298,7 +269,7 @@ fn check_reports_file_line_and_key_and_exits_2() {
         "{e}"
     );
     // `up` refuses it the same way, starting nothing.
-    let r = Command::new(bin_dir().join("r3dp"))
+    let r = Command::new(r3dp_tests::bin_dir().join("r3dp"))
         .arg("up")
         .arg(&file)
         .output()

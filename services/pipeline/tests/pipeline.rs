@@ -2,7 +2,7 @@
 //! its own iceoryx2 namespace.
 
 use r3dp_schemas::{ActionChunkHeader, Delivery, Namespace, Stream, TensorHeader};
-use r3dp_tests::ChildGuard;
+use r3dp_tests::{ChildGuard, one_pipeline};
 use r3dp_transport::{PortOptions, ReadMode, Subscriber, Transport};
 use std::collections::BTreeMap;
 use std::process::Command;
@@ -10,15 +10,6 @@ use std::time::{Duration, Instant};
 
 const CAMERA: &str = env!("CARGO_BIN_EXE_camera");
 
-/// One pipeline (five processes) at a time: two cores cannot run several side by side without every
-/// realtime stage starving, which is a property of this machine, not of the code under test.
-static ONE_PIPELINE: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-fn one_pipeline() -> std::sync::MutexGuard<'static, ()> {
-    ONE_PIPELINE
-        .lock()
-        .unwrap_or_else(std::sync::PoisonError::into_inner)
-}
 const SLOW: &str = env!("CARGO_BIN_EXE_slow-encoder");
 const FAST: &str = env!("CARGO_BIN_EXE_fast-encoder");
 const FUSER: &str = env!("CARGO_BIN_EXE_fuser");
