@@ -56,6 +56,19 @@ fn up(text: &str, dir: &Path) -> Run {
     }
 }
 
+impl Run {
+    /// Asserts the exit code, showing both output streams when it differs.
+    fn expect_code(&self, code: i32) {
+        assert_eq!(
+            self.code,
+            Some(code),
+            "stdout:\n{}\nstderr:\n{}",
+            self.stdout,
+            self.stderr
+        );
+    }
+}
+
 /// The row of `id` in the end-of-run service table: restarts, produced.
 fn row(stdout: &str, id: &str) -> (u64, u64) {
     let line = stdout
@@ -81,13 +94,7 @@ fn a_crashing_service_is_restarted_with_backoff_and_the_pipeline_carries_on() {
         ],
     );
     let r = up(&text, dir.path());
-    assert_eq!(
-        r.code,
-        Some(0),
-        "stdout:\n{}\nstderr:\n{}",
-        r.stdout,
-        r.stderr
-    );
+    r.expect_code(0);
     let (restarts, _) = row(&r.stdout, "slow-encoder");
     assert!(
         restarts >= 2,
@@ -130,13 +137,7 @@ fn past_max_restarts_the_supervisor_stops_everything_and_says_why() {
     );
     let t0 = Instant::now();
     let r = up(&text, dir.path());
-    assert_eq!(
-        r.code,
-        Some(1),
-        "stdout:\n{}\nstderr:\n{}",
-        r.stdout,
-        r.stderr
-    );
+    r.expect_code(1);
     assert!(
         t0.elapsed() < Duration::from_secs(50),
         "gave up long before the 60 s duration"
@@ -167,13 +168,7 @@ fn a_hung_service_is_killed_and_restarted_after_health_check_timeout() {
         ],
     );
     let r = up(&text, dir.path());
-    assert_eq!(
-        r.code,
-        Some(0),
-        "stdout:\n{}\nstderr:\n{}",
-        r.stdout,
-        r.stderr
-    );
+    r.expect_code(0);
     assert!(r.stderr.contains("hung"), "{}", r.stderr);
     let (restarts, _) = row(&r.stdout, "fast-encoder");
     assert!(restarts >= 1, "{}", r.stdout);

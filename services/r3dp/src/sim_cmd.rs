@@ -9,6 +9,25 @@ fn task(s: &str) -> Result<Task, String> {
     Task::parse(s).map_err(|e| e.to_string())
 }
 
+/// Camera resolution of the simulator.
+#[derive(clap::Args)]
+pub struct Resolution {
+    #[arg(long, default_value_t = 224)]
+    width: u32,
+    #[arg(long, default_value_t = 126)]
+    height: u32,
+}
+
+impl Resolution {
+    fn env_config(&self) -> EnvConfig {
+        EnvConfig {
+            width: self.width,
+            height: self.height,
+            ..Default::default()
+        }
+    }
+}
+
 #[derive(clap::Args)]
 pub struct RecordArgs {
     /// Task: pick-place, stack-blocks or handover.
@@ -23,21 +42,15 @@ pub struct RecordArgs {
     /// Output folder (files `<task>-<seed>.mcap`).
     #[arg(long)]
     out: PathBuf,
-    #[arg(long, default_value_t = 224)]
-    width: u32,
-    #[arg(long, default_value_t = 126)]
-    height: u32,
+    #[command(flatten)]
+    resolution: Resolution,
     /// No progress bar (for logs and CI).
     #[arg(long)]
     no_progress: bool,
 }
 
 pub fn record(a: RecordArgs) -> Result<()> {
-    let config = EnvConfig {
-        width: a.width,
-        height: a.height,
-        ..Default::default()
-    };
+    let config = a.resolution.env_config();
     let bar = if a.no_progress {
         indicatif::ProgressBar::hidden()
     } else {
@@ -90,18 +103,12 @@ pub struct SnapshotArgs {
     /// Output folder (files `<task>-<view>.png`).
     #[arg(long)]
     out: PathBuf,
-    #[arg(long, default_value_t = 224)]
-    width: u32,
-    #[arg(long, default_value_t = 126)]
-    height: u32,
+    #[command(flatten)]
+    resolution: Resolution,
 }
 
 pub fn snapshot(a: SnapshotArgs) -> Result<()> {
-    let config = EnvConfig {
-        width: a.width,
-        height: a.height,
-        ..Default::default()
-    };
+    let config = a.resolution.env_config();
     let mut env = r3dp_sim::Env::new(a.task, a.seed, config)?;
     let mut expert = Expert::new(a.task, &env.world);
     for _ in 0..a.step {
