@@ -8,8 +8,10 @@
 //! iceoryx2 when `receive` returns it (the bytes are already in its address space), for the socket when
 //! `read_exact` has copied the last byte. Results come from HDR histograms.
 
+mod memory;
 mod models;
 mod pipeline;
+mod plot;
 mod sim;
 mod transport;
 mod vggt;
@@ -33,9 +35,11 @@ enum Cmd {
     Models(models::Args),
     /// VGGT forward latency, effective GFLOP/s against measured matmul GFLOP/s, and peak RSS.
     Vggt(vggt::Args),
-    /// The real pipeline through the supervisor: naive vs R3DP at each τ, obs-encoder and action
-    /// latency from HDR histograms.
+    /// The real pipeline through the supervisor: naive vs R3DP at each τ, own process and in line,
+    /// obs-encoder and action latency, per-stage breakdown, CDF plot, transport — one report.
     Pipeline(pipeline::Args),
+    /// Resident and shared memory of every service at start, after warm-up and after a long run.
+    Memory(memory::Args),
     /// Simulator steps/s (physics + both views) and scripted-expert success rates.
     Sim(sim::Args),
     /// Print the per-stage table of histogram files written by the services (`<out>/<stage>.json`),
@@ -76,6 +80,7 @@ fn main() {
         Cmd::Vggt(a) => vggt::run(a),
         Cmd::Sim(a) => sim::run(a),
         Cmd::Pipeline(a) => pipeline::run(a),
+        Cmd::Memory(a) => memory::run(a),
         Cmd::Summary { files } => summary(&files),
         Cmd::TransportRx(a) => transport::rx(a),
     };

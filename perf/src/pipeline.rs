@@ -1,19 +1,26 @@
-//! The paper's latency comparison on the real multi-process pipeline: naive (VGGT on every frame)
-//! against R3DP at several τ, each run through the supervisor on the same recording at the same frame
-//! rate, side by side in one invocation. Reports observation-encoder latency (capture → fused
-//! embedding ready, `fuser.end_to_end`) and action latency (capture → chunk ready,
-//! `policy.end_to_end`) from the services' HDR histograms, with ratios naive / R3DP.
+//! The paper's latency comparison on the real multi-process pipeline, side by side in one
+//! invocation: naive (VGGT on every frame) and R3DP at several τ, each run through the supervisor on
+//! the same recording at the same frame rate, and each in two placements —
 //!
-//! Not measured here (yet): the "one process, key frames in line" variant of the paper, peak RSS over
-//! a 10-minute run, and latency-CDF plots.
+//! - **own process** (how we run it): the slow encoder is its own process on its own cadence; the
+//!   fast path never waits for it;
+//! - **in line** (how the paper measures it): the fast encoder runs VGGT itself on each key frame, so
+//!   a key frame's latency includes the VGGT encode and the mean falls with τ.
+//!
+//! Reports observation-encoder latency (capture → fused embedding, `fuser.end_to_end`) and action
+//! latency (capture → chunk, `policy.end_to_end`) from the services' HDR histograms, the per-stage
+//! breakdown (queue wait = send → receive, compute), deadline misses at the control period, latency
+//! CDFs as SVG, and (optionally) the transport benchmark — one Markdown report plus CSV and the
+//! merged HDR histograms.
 
+use crate::plot::{self, Curve, Panel};
 use anyhow::{Context, Result, ensure};
 use r3dp_sim::{EnvConfig, Task, episode};
 use r3dp_supervisor::config::{Camera, Mode, Resolver, Source};
 use r3dp_supervisor::{Outcome, Supervisor};
 use r3dp_telemetry::{Histograms, Summary, write_atomic};
 use std::fmt::Write as _;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Duration;
 
 #[derive(clap::Args)]
@@ -28,31 +35,86 @@ pub struct Args {
     /// recorded once into `<out>/pipeline-recording/`.
     #[arg(long)]
     recording: Option<PathBuf>,
-    /// Output folder for `pipeline.md`, `pipeline.csv` and each run's histograms.
+    /// Only the own-process placement (skip the paper's in-line runs).
+    #[arg(long)]
+    no_inline: bool,
+    /// Samples per case of the transport benchmark run first into the same report; 0 skips it.
+    #[arg(long, default_value_t = 1000)]
+    transport_samples: usize,
+    /// Output folder for `pipeline.md`, `pipeline.csv`, `pipeline-cdf.svg`,
+    /// `pipeline-histograms.json` and each run's files (`pipeline-runs/`).
     #[arg(long, default_value = "perf/results")]
     out: PathBuf,
 }
 
-struct Row {
-    name: String,
-    obs: Option<Summary>,
-    act: Option<Summary>,
-    misses: u64,
-    produced: u64,
+/// Which system a run measures.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum System {
+    Naive,
+    FastAlone,
+    R3dp(u64),
 }
 
-fn summary(h: &Histograms, stage: &str) -> Option<Summary> {
-    h.summaries().into_iter().find(|s| s.stage == stage)
+impl System {
+    fn name(self) -> String {
+        match self {
+            Self::Naive => "naive DP+VGGT+MVFF (VGGT every frame)".into(),
+            Self::FastAlone => "fast path alone (slow encoder idle)".into(),
+            Self::R3dp(t) => format!("R3DP τ = {t}"),
+        }
+    }
+}
+
+struct Run {
+    system: System,
+    inline: bool,
+    hist: Histograms,
+    /// Heartbeat counters by node id.
+    beats: Vec<(String, serde_json::Value)>,
+}
+
+impl Run {
+    fn placement(&self) -> &'static str {
+        if self.inline {
+            "in line"
+        } else {
+            "own process"
+        }
+    }
+
+    fn slug(&self) -> String {
+        let s = match self.system {
+            System::Naive => "naive".into(),
+            System::FastAlone => "fast-alone".into(),
+            System::R3dp(t) => format!("r3dp-tau{t}"),
+        };
+        if self.inline {
+            format!("{s}-inline")
+        } else {
+            s
+        }
+    }
+
+    fn summary(&self, stage: &str) -> Option<Summary> {
+        self.hist.summaries().into_iter().find(|s| s.stage == stage)
+    }
+
+    fn beat(&self, node: &str, key: &str) -> Option<u64> {
+        self.beats
+            .iter()
+            .find(|(id, _)| id == node)
+            .and_then(|(_, b)| b.get(key))
+            .and_then(serde_json::Value::as_u64)
+    }
 }
 
 fn ms(ns: f64) -> String {
     format!("{:.1}", ns / 1e6)
 }
 
-pub fn run(a: Args) -> Result<()> {
-    r3dp_transport::shutdown::install()?;
-    ensure!(a.seconds > 0.0, "--seconds must be positive");
-    let recording = match a.recording.clone() {
+/// The recording to replay: the given one, or scripted episodes recorded once.
+fn recording(a: &Args) -> Result<PathBuf> {
+    let r = match a.recording.clone() {
         Some(r) => r,
         None => {
             let dir = a.out.join("pipeline-recording");
@@ -65,32 +127,54 @@ pub fn run(a: Args) -> Result<()> {
             dir
         }
     };
-    let recording =
-        std::fs::canonicalize(&recording).with_context(|| format!("{}", recording.display()))?;
-    // (name, mode, τ)
-    let mut configs: Vec<(String, Mode, u64)> = vec![
-        ("naive (VGGT every frame)".into(), Mode::Naive, 1),
-        (
-            "fast path alone (slow encoder idle)".into(),
-            Mode::Realtime,
-            1_000_000,
-        ),
-    ];
+    std::fs::canonicalize(&r).with_context(|| format!("{}", r.display()))
+}
+
+pub fn run(a: Args) -> Result<()> {
+    r3dp_transport::shutdown::install()?;
+    ensure!(a.seconds > 0.0, "--seconds must be positive");
+    ensure!(
+        a.taus.iter().all(|&t| t >= 1),
+        "--taus must be at least 1 each"
+    );
+    let transport_md = if a.transport_samples > 0 {
+        eprintln!(
+            "transport benchmark, {} samples per case …",
+            a.transport_samples
+        );
+        crate::transport::run(crate::transport::Args::with_samples(
+            a.transport_samples,
+            a.out.clone(),
+        ))?;
+        Some(std::fs::read_to_string(a.out.join("transport.md"))?)
+    } else {
+        None
+    };
+    let recording = recording(&a)?;
+    // (system, in line, mode, τ); own and in-line runs of one system back to back.
+    let mut plan = vec![(System::Naive, false, Mode::Naive, 1)];
+    if !a.no_inline {
+        plan.push((System::Naive, true, Mode::Inline, 1));
+    }
+    plan.push((System::FastAlone, false, Mode::Realtime, 1_000_000));
     for &t in &a.taus {
-        configs.push((format!("R3DP τ = {t}"), Mode::Realtime, t));
+        plan.push((System::R3dp(t), false, Mode::Realtime, t));
+        if !a.no_inline {
+            plan.push((System::R3dp(t), true, Mode::Inline, t));
+        }
     }
     let cwd = std::env::current_dir()?;
-    let mut rows = Vec::new();
-    for (i, (name, mode, tau)) in configs.iter().enumerate() {
+    let mut runs: Vec<Run> = Vec::new();
+    for (i, &(system, inline, mode, tau)) in plan.iter().enumerate() {
         let mut c = r3dp_supervisor::config::parse(
             "<embedded configs/default.toml>",
             r3dp_supervisor::DEFAULT_CONFIG,
             &Resolver::standard(&cwd),
         )?;
+        c.set_mode(mode);
         let p = &mut c.pipeline;
         p.namespace = r3dp_schemas::Namespace::unique(&format!("perf{i}")).to_string();
-        p.mode = *mode;
-        p.tau = *tau;
+        p.tau = tau;
         p.duration = Some(Duration::from_secs_f64(a.seconds));
         p.out = a.out.join("pipeline-runs").join(format!("run{i}"));
         p.camera = Camera {
@@ -100,82 +184,151 @@ pub fn run(a: Args) -> Result<()> {
             replay: Some(recording.clone()),
             speed: 1.0,
         };
-        eprintln!("{name}: {} s …", a.seconds);
-        let run = Supervisor::new(c.clone()).run()?;
-        if let Outcome::Failed(why) = &run.outcome {
-            anyhow::bail!("{name}: {why}");
+        let placement = if inline { "in line" } else { "own process" };
+        eprintln!(
+            "[{}/{}] {} ({placement}): {} s …",
+            i + 1,
+            plan.len(),
+            system.name(),
+            a.seconds
+        );
+        let report = Supervisor::new(c.clone()).run()?;
+        if let Outcome::Failed(why) = &report.outcome {
+            anyhow::bail!("{} ({placement}): {why}", system.name());
         }
-        let _ = r3dp_supervisor::report(&c, &run)?;
-        let text = std::fs::read_to_string(p_out(&c.pipeline.out))?;
-        let h = Histograms::from_json(&text)?;
-        let beat = |id: &str, k: &str| {
-            run.nodes
+        let _ = r3dp_supervisor::report(&c, &report)?;
+        let file = c.pipeline.out.join("histograms.json");
+        let text = std::fs::read_to_string(&file).with_context(|| format!("{}", file.display()))?;
+        runs.push(Run {
+            system,
+            inline,
+            hist: Histograms::from_json(&text)?,
+            beats: report
+                .nodes
                 .iter()
-                .find(|n| n.id == id)
-                .and_then(|n| n.heartbeat.as_ref())
-                .and_then(|h| h.get(k))
-                .and_then(serde_json::Value::as_u64)
-                .unwrap_or(0)
-        };
-        rows.push(Row {
-            name: name.clone(),
-            obs: summary(&h, "fuser.end_to_end"),
-            act: summary(&h, "policy.end_to_end"),
-            misses: beat("policy", "deadline_misses"),
-            produced: beat("policy", "produced"),
+                .filter_map(|n| Some((n.id.clone(), n.heartbeat.clone()?)))
+                .collect(),
         });
         if r3dp_transport::shutdown::requested() {
             break;
         }
     }
-    let md = render(&rows, &a);
+    let svg = a.out.join("pipeline-cdf.svg");
+    plot_cdfs(&runs, &a.taus, &svg)?;
+    let md = render(&runs, &a, transport_md.as_deref());
     println!("{md}");
     write_atomic(&a.out.join("pipeline.md"), md.as_bytes())?;
-    let mut csv = String::from("config,metric,count,p50_ns,p90_ns,p99_ns,p999_ns,max_ns,mean_ns\n");
-    for r in &rows {
-        for (m, s) in [("obs_encoder", &r.obs), ("action", &r.act)] {
-            if let Some(s) = s {
-                let _ = writeln!(
-                    csv,
-                    "{},{m},{},{},{},{},{},{},{:.0}",
-                    r.name, s.count, s.p50_ns, s.p90_ns, s.p99_ns, s.p999_ns, s.max_ns, s.mean_ns
-                );
-            }
-        }
+    write_atomic(&a.out.join("pipeline.csv"), csv(&runs).as_bytes())?;
+    let mut all = Histograms::new();
+    for r in &runs {
+        all.merge_prefixed(&format!("{}/", r.slug()), &r.hist)?;
     }
-    write_atomic(&a.out.join("pipeline.csv"), csv.as_bytes())?;
+    write_atomic(
+        &a.out.join("pipeline-histograms.json"),
+        all.to_json().as_bytes(),
+    )?;
+    eprintln!("wrote {}", a.out.display());
     Ok(())
 }
 
-fn p_out(out: &Path) -> PathBuf {
-    out.join("histograms.json")
+/// Every stage's summary of every run.
+fn csv(runs: &[Run]) -> String {
+    let mut csv =
+        String::from("system,placement,stage,count,p50_ns,p90_ns,p99_ns,p999_ns,max_ns,mean_ns\n");
+    for r in runs {
+        for s in r.hist.summaries() {
+            let _ = writeln!(
+                csv,
+                "{},{},{},{},{},{},{},{},{},{:.0}",
+                r.system.name(),
+                r.placement(),
+                s.stage,
+                s.count,
+                s.p50_ns,
+                s.p90_ns,
+                s.p99_ns,
+                s.p999_ns,
+                s.max_ns,
+                s.mean_ns
+            );
+        }
+    }
+    csv
 }
 
-fn render(rows: &[Row], a: &Args) -> String {
+/// Obs-encoder CDFs: own process (left) and in line (right), naive and each τ.
+fn plot_cdfs(runs: &[Run], taus: &[u64], svg: &std::path::Path) -> Result<()> {
+    let stage = "fuser.end_to_end";
+    let mut panels = Vec::new();
+    let mut x_max: f64 = 50.0;
+    for inline in [false, true] {
+        let mut curves = Vec::new();
+        for r in runs.iter().filter(|r| r.inline == inline) {
+            let Some(h) = r.hist.get(stage) else { continue };
+            x_max = x_max.max(h.value_at_quantile(0.999) as f64 / 1e6 * 1.05);
+            curves.push(Curve {
+                label: r.system.name(),
+                hist: h,
+                colour: match r.system {
+                    System::Naive => 0,
+                    System::FastAlone => 1,
+                    System::R3dp(t) => 2 + taus.iter().position(|&x| x == t).unwrap_or(0),
+                },
+                dashed: r.system == System::FastAlone,
+            });
+        }
+        if !curves.is_empty() {
+            panels.push(Panel {
+                title: if inline {
+                    "in line: VGGT inside the fast encoder (paper's setup)".into()
+                } else {
+                    "own process: slow encoder beside the fast path".into()
+                },
+                curves,
+            });
+        }
+    }
+    plot::cdf_svg(svg, &panels, x_max)
+}
+
+fn render(runs: &[Run], a: &Args, transport_md: Option<&str>) -> String {
+    let taus = a
+        .taus
+        .iter()
+        .map(u64::to_string)
+        .collect::<Vec<_>>()
+        .join(",");
     let mut s = format!(
-        "# Pipeline latency: naive vs R3DP across τ\n\n`cargo run --release -p r3dp-perf -- pipeline \
-         --seconds {} --taus {}` — five service processes per configuration through the supervisor, \
-         replaying the same scripted pick-place recording at 10 Hz, CPU presets, one thread per \
-         service, 2 cores. Obs encoder = capture → fused embedding (`fuser.end_to_end`); action = \
-         capture → chunk (`policy.end_to_end`). ms.\n\n\
-         | configuration | obs p50 | obs p90 | obs p99 | obs p99.9 | obs max | obs mean | action p50 | action p99 | action mean | chunks | deadline misses |\n\
-         |---|---|---|---|---|---|---|---|---|---|---|---|\n",
+        "# Pipeline latency: naive vs R3DP across τ\n\n\
+         `cargo run --release -p r3dp-perf -- pipeline --seconds {} --taus {taus}{}` — the \
+         service processes of each configuration through the supervisor, replaying the same scripted \
+         pick-place recording at 10 Hz; CPU presets, one thread per service, 2 cores. Obs encoder = \
+         capture → fused embedding (`fuser.end_to_end`); action = capture → chunk \
+         (`policy.end_to_end`); misses = outputs later than the 100 ms control period. ms.\n\n\
+         | system | placement | obs p50 | obs p90 | obs p99 | obs p99.9 | obs max | obs mean | action p50 | action p99 | action mean | chunks | obs misses | action misses |\n\
+         |---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
         a.seconds,
-        a.taus
-            .iter()
-            .map(u64::to_string)
-            .collect::<Vec<_>>()
-            .join(",")
+        if a.no_inline { " --no-inline" } else { "" },
     );
-    for r in rows {
-        let (Some(o), Some(c)) = (&r.obs, &r.act) else {
-            let _ = writeln!(s, "| {} | no samples |||||||||||", r.name);
+    for r in runs {
+        let (Some(o), Some(c)) = (
+            r.summary("fuser.end_to_end"),
+            r.summary("policy.end_to_end"),
+        ) else {
+            let _ = writeln!(
+                s,
+                "| {} | {} | no samples ||||||||||||",
+                r.system.name(),
+                r.placement()
+            );
             continue;
         };
+        let n = |v: Option<u64>| v.map_or("-".into(), |v| v.to_string());
         let _ = writeln!(
             s,
-            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
-            r.name,
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
+            r.system.name(),
+            r.placement(),
             ms(o.p50_ns as f64),
             ms(o.p90_ns as f64),
             ms(o.p99_ns as f64),
@@ -185,26 +338,75 @@ fn render(rows: &[Row], a: &Args) -> String {
             ms(c.p50_ns as f64),
             ms(c.p99_ns as f64),
             ms(c.mean_ns),
-            r.produced,
-            r.misses
+            n(r.beat("policy", "produced")),
+            n(r.beat("fuser", "deadline_misses")),
+            n(r.beat("policy", "deadline_misses")),
         );
     }
-    let naive = rows.first().and_then(|r| r.obs.clone());
-    let alone = rows.get(1).and_then(|r| r.obs.clone());
-    s += "\n| R3DP | naive / R3DP (mean) | naive / R3DP (p99) | R3DP p99 / fast path alone p99 |\n|---|---|---|---|\n";
-    for r in rows.iter().skip(2) {
-        if let (Some(n), Some(o), Some(f)) = (&naive, &r.obs, &alone) {
-            let _ = writeln!(
-                s,
-                "| {} | {:.2} | {:.2} | {:.2} |",
-                r.name,
-                n.mean_ns / o.mean_ns,
-                n.p99_ns as f64 / o.p99_ns as f64,
-                o.p99_ns as f64 / f.p99_ns as f64
-            );
-        }
+    let obs = |system: System, inline: bool| {
+        runs.iter()
+            .find(|r| r.system == system && r.inline == inline)
+            .and_then(|r| r.summary("fuser.end_to_end"))
+    };
+    s += "\nRatios of the obs-encoder latency (> 1: R3DP is faster):\n\n\
+          | τ | naive / R3DP mean, own process | naive / R3DP p99, own process | naive / R3DP mean, in line | naive / R3DP p99, in line | R3DP p99 / fast path alone p99, own process |\n\
+          |---|---|---|---|---|---|\n";
+    let ratio = |n: &Option<Summary>, r: &Option<Summary>, p99: bool| match (n, r) {
+        (Some(n), Some(r)) if p99 => format!("{:.2}", n.p99_ns as f64 / r.p99_ns as f64),
+        (Some(n), Some(r)) => format!("{:.2}", n.mean_ns / r.mean_ns),
+        _ => "-".into(),
+    };
+    let alone = obs(System::FastAlone, false);
+    for &t in &a.taus {
+        let (no, ni) = (obs(System::Naive, false), obs(System::Naive, true));
+        let (ro, ri) = (obs(System::R3dp(t), false), obs(System::R3dp(t), true));
+        let vs_alone = match (&ro, &alone) {
+            (Some(r), Some(f)) => format!("{:.2}", r.p99_ns as f64 / f.p99_ns as f64),
+            _ => "-".into(),
+        };
+        let _ = writeln!(
+            s,
+            "| {t} | {} | {} | {} | {} | {vs_alone} |",
+            ratio(&no, &ro, false),
+            ratio(&no, &ro, true),
+            ratio(&ni, &ri, false),
+            ratio(&ni, &ri, true),
+        );
     }
-    s += "\nNot measured here (yet): the paper's in-line variant (slow encoder in the fast \
-          process), peak RSS over a 10-minute run, latency-CDF plots.\n";
+    s += "\nPer-stage breakdown, p50 / p99 in ms (queue = send → receive: transport plus time \
+          waiting behind the stage's previous input; compute = the stage's own work):\n\n\
+          | system | placement | slow compute | fast queue | fast compute | fuser queue | fuser compute | policy queue | policy compute |\n\
+          |---|---|---|---|---|---|---|---|---|\n";
+    for r in runs {
+        let cell = |stage: &str| {
+            r.summary(stage).map_or("-".into(), |x| {
+                format!("{} / {}", ms(x.p50_ns as f64), ms(x.p99_ns as f64))
+            })
+        };
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} |",
+            r.system.name(),
+            r.placement(),
+            cell("slow_encoder.compute"),
+            cell("fast_encoder.queue_wait"),
+            cell("fast_encoder.compute"),
+            cell("fuser.queue_wait"),
+            cell("fuser.compute"),
+            cell("policy.queue_wait"),
+            cell("policy.compute"),
+        );
+    }
+    s += "\n![obs-encoder latency CDFs](pipeline-cdf.svg)\n";
+    if let Some(t) = transport_md {
+        let _ = write!(
+            s,
+            "\n## Transport (same invocation)\n\nOne-way latency across two processes, \
+             {} samples per case:\n\n{t}",
+            a.transport_samples
+        );
+    }
+    s += "\nHDR histograms of every run: `pipeline-histograms.json` (stages prefixed by the run), \
+          every stage's summary: `pipeline.csv`.\n";
     s
 }

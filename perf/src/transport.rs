@@ -32,6 +32,20 @@ pub struct Args {
     out: Option<PathBuf>,
 }
 
+impl Args {
+    /// The default cases with `samples` per case, written to `out` (for the combined report).
+    pub fn with_samples(samples: usize, out: PathBuf) -> Self {
+        Self {
+            samples,
+            warmup: 100,
+            sizes: vec![64, 1 << 20, 4 << 20],
+            gap_us: 2000,
+            pin: false,
+            out: Some(out),
+        }
+    }
+}
+
 #[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum, Debug)]
 pub enum Mode {
     /// iceoryx2, consumer sleeps on the event (WaitSet/listener) and wakes per sample.

@@ -397,3 +397,25 @@ fn sigterm_stops_a_blocked_subscriber_within_one_second() {
     assert!(status.success(), "{status:?}");
     assert!(child.rest_of_stdout().contains("clean exit"));
 }
+
+#[test]
+fn a_publishers_data_segment_reserves_its_worst_case_chunks_and_no_more() {
+    let ns = Namespace::unique("segment");
+    let tp = Transport::new(&ns, "owner").unwrap();
+    let bytes = 1usize << 20;
+    let _publisher = tp
+        .publisher::<TensorHeader>(Stream::R3df, PortOptions::new(bytes))
+        .unwrap();
+    let reserved: u64 = Transport::leftovers(&ns)
+        .iter()
+        .filter(|p| p.extension().is_some_and(|e| e == "data"))
+        .map(|p| std::fs::metadata(p).unwrap().len())
+        .sum();
+    // 4 subscribers × (queue 4 + 2 borrowed) + history 1 + 2 loans = 27 chunks of 1 MiB plus headers.
+    // (A 64-byte-aligned `[u8]` payload used to reserve 64 bytes per byte: 1.7 GiB here.)
+    let chunk = bytes as u64;
+    assert!(
+        (27 * chunk..=30 * chunk).contains(&reserved),
+        "data segment of {reserved} bytes for 1 MiB chunks"
+    );
+}

@@ -578,6 +578,70 @@ fn naive_mode_runs_vggt_on_every_frame_through_the_same_services() {
     }
 }
 
+/// The paper's in-line placement: no slow-encoder process; the fast encoder runs VGGT itself on
+/// each key frame (ids ≡ 0 mod τ) and TFPNet on the frames between.
+#[test]
+fn inline_mode_encodes_key_frames_inside_the_fast_encoder_without_a_slow_process() {
+    let _one = one_pipeline();
+    let (frames, tau) = (16, 4);
+    let ns = Namespace::unique("inline");
+    let out = std::env::temp_dir().join(format!("r3dp-pipeline-{ns}"));
+    let mut services = Vec::new();
+    for (name, bin) in [("fast-encoder", FAST), ("fuser", FUSER), ("policy", POLICY)] {
+        services.push((
+            name,
+            ChildGuard::spawn(command(bin, &ns, "inline", tau, &out, &[])),
+        ));
+    }
+    for (_, s) in &mut services {
+        s.wait_for_line("ready", Duration::from_secs(120));
+    }
+    let mut p = Pipeline {
+        services,
+        camera: None,
+    };
+    let tp = Transport::new(&ns, "test-taps").unwrap();
+    let mut taps = Taps::open_with(&tp, None);
+    p.start_camera_with(
+        &ns,
+        "inline",
+        tau,
+        &out,
+        &["--frames", &frames.to_string(), "--wait-subscribers", "2"],
+    );
+    let seen = taps.collect_until(Duration::from_secs(120), |s| {
+        s.r3df_key.keys().any(|&id| id == frames - 1)
+    });
+    let stdout = p.stop();
+    let _ = std::fs::remove_dir_all(&out);
+    assert!(
+        seen.r3df_key.len() as u64 >= frames / 2,
+        "only {} of {frames} R3DFs",
+        seen.r3df_key.len()
+    );
+    for (&id, keys) in &seen.r3df_key {
+        assert_eq!(keys.len(), 1, "frame {id}: R3DF count");
+        let key = keys[0];
+        assert!(key <= id && key % tau == 0, "frame {id}: key frame {key}");
+        if id % tau == 0 {
+            assert_eq!(key, id, "a key frame's own VGGT feature is its R3DF");
+        }
+    }
+    assert!(
+        stdout["fast-encoder"].contains("rebased"),
+        "{}",
+        stdout["fast-encoder"]
+    );
+
+    // A slow encoder does not belong in an in-line pipeline: a clear error, exit 1.
+    let slow = command(SLOW, &ns, "inline", tau, &out, &[])
+        .output()
+        .expect("running slow-encoder");
+    assert_eq!(slow.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&slow.stderr);
+    assert!(err.contains("--mode inline"), "{err}");
+}
+
 /// A frame that does not fit the loaded models is rejected with a logged error and a counter; the
 /// services keep running and process the frames after it. Every service heartbeats meanwhile.
 #[test]

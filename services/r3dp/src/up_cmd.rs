@@ -1,7 +1,7 @@
 //! `r3dp up [CONFIG]` and `r3dp check CONFIG`: the supervisor from the command line.
 
 use anyhow::Result;
-use r3dp_supervisor::config::{Mode, Resolver};
+use r3dp_supervisor::config::Resolver;
 use r3dp_supervisor::{Config, ConfigError, Outcome, Supervisor};
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -91,11 +91,7 @@ pub fn up(a: UpArgs) -> Result<i32> {
     println!(
         "r3dp up: {} ({} mode, τ = {}, {} camera, {}) → {}",
         config.file,
-        match p.mode {
-            Mode::Realtime => "realtime",
-            Mode::Lockstep => "lockstep",
-            Mode::Naive => "naive",
-        },
+        p.mode.as_str(),
         p.tau,
         match p.camera.source {
             r3dp_supervisor::config::Source::Sim => format!("simulator {}", p.camera.task),

@@ -64,6 +64,9 @@ pub enum Mode {
     Realtime,
     Lockstep,
     Naive,
+    /// VGGT in line inside the fast encoder (the paper's measurement): slow-encoder nodes are not
+    /// started.
+    Inline,
 }
 
 impl Mode {
@@ -72,6 +75,7 @@ impl Mode {
             Self::Realtime => "realtime",
             Self::Lockstep => "lockstep",
             Self::Naive => "naive",
+            Self::Inline => "inline",
         }
     }
 }
@@ -599,7 +603,8 @@ pub fn parse(file: &str, text: &str, resolver: &Resolver) -> Result<Config, Conf
         ));
     }
     let order = start_order(&nodes);
-    let nodes = order.into_iter().map(|i| nodes[i].clone()).collect();
+    let mut nodes = order.into_iter().map(|i| nodes[i].clone()).collect();
+    drop_slow_encoders_if_inline(p.mode, &mut nodes);
     Ok(Config {
         file: file.to_owned(),
         pipeline: Pipeline {
@@ -636,6 +641,23 @@ fn first_frame(path: &Path) -> Result<r3dp_schemas::FrameHeader, String> {
     r3dp_sim::episode::decode_frame(path, 0, &m.data)
         .map(|(h, _)| h)
         .map_err(|e| e.to_string())
+}
+
+/// In inline mode the fast encoder runs VGGT itself: slow-encoder nodes are left out, and so are
+/// the inputs that named them (the camera counts its frame readers from the inputs).
+fn drop_slow_encoders_if_inline(mode: Mode, nodes: &mut Vec<Node>) {
+    if mode != Mode::Inline {
+        return;
+    }
+    let gone: Vec<String> = nodes
+        .iter()
+        .filter(|n| n.stage == StageKind::SlowEncoder)
+        .map(|n| format!("{}/", n.id))
+        .collect();
+    nodes.retain(|n| n.stage != StageKind::SlowEncoder);
+    for n in nodes.iter_mut() {
+        n.inputs.retain(|i| !gone.iter().any(|g| i.starts_with(g)));
+    }
 }
 
 /// Start order: a node starts after every node that reads its outputs, so no sample is published
@@ -676,6 +698,13 @@ fn start_order(nodes: &[Node]) -> Vec<usize> {
 }
 
 impl Config {
+    /// Switches the pipeline mode, as if the file had said so. Switching to inline leaves the
+    /// slow-encoder nodes out for good.
+    pub fn set_mode(&mut self, mode: Mode) {
+        self.pipeline.mode = mode;
+        drop_slow_encoders_if_inline(mode, &mut self.nodes);
+    }
+
     /// Reads and checks a config file.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
         let text = std::fs::read_to_string(path).map_err(|e| ConfigError {
@@ -830,6 +859,33 @@ inputs = ["fuser/fused"]
     fn bad(text: &str) -> ConfigError {
         let dir = tempfile::tempdir().unwrap();
         parse("bad.toml", text, &resolver(dir.path())).unwrap_err()
+    }
+
+    #[test]
+    fn inline_mode_leaves_the_slow_encoder_out_and_the_camera_waits_for_one_reader_less() {
+        let dir = tempfile::tempdir().unwrap();
+        let from_file = parse(
+            "inline.toml",
+            &GOOD.replace("tau = 4", "tau = 4\nmode = \"inline\""),
+            &resolver(dir.path()),
+        )
+        .unwrap();
+        let mut switched = parse("good.toml", GOOD, &resolver(dir.path())).unwrap();
+        switched.set_mode(Mode::Inline);
+        for c in [&from_file, &switched] {
+            let order: Vec<_> = c.nodes.iter().map(|n| n.id.as_str()).collect();
+            assert_eq!(order, ["policy", "fuser", "fast", "camera"]);
+            assert!(
+                c.nodes
+                    .iter()
+                    .all(|n| n.inputs.iter().all(|i| !i.starts_with("slow/")))
+            );
+            let args = c.command_args(c.nodes.last().unwrap()).join(" ");
+            assert!(
+                args.contains("--wait-subscribers 2") && args.contains("--mode inline"),
+                "{args}"
+            );
+        }
     }
 
     #[test]

@@ -432,7 +432,7 @@ pub fn run(a: CameraArgs) -> Result<()> {
             break;
         };
         *loan.header_mut() = h;
-        loan.send()?;
+        crate::stage::sent(loan.send())?;
         id += 1;
         lat.produced += 1;
         while let Some(s) = actions.try_next()? {

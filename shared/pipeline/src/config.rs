@@ -12,6 +12,10 @@ pub enum Mode {
     Lockstep,
     /// VGGT on every frame, no TFPNet (DP+VGGT).
     Naive,
+    /// The paper's measurement setup: one process runs VGGT on the key frames (ids ≡ 0 mod τ) in
+    /// line with TFPNet on the others, so a key frame's latency includes the VGGT encode. No
+    /// slow-encoder process.
+    Inline,
 }
 
 /// Settings every stage takes (one flag set, so one config drives all processes).
@@ -101,7 +105,7 @@ impl PipelineArgs {
     /// Delivery of `stream` in this mode: lockstep and naive are lossless end to end.
     pub fn delivery(&self, stream: Stream) -> Delivery {
         match self.mode {
-            Mode::Realtime => stream.realtime_delivery(),
+            Mode::Realtime | Mode::Inline => stream.realtime_delivery(),
             Mode::Lockstep | Mode::Naive => Delivery::Lossless { depth: 4 },
         }
     }

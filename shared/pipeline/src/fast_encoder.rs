@@ -1,7 +1,9 @@
 //! The fast encoder: TFPNet on every frame. It keeps the previous feature; when an S3DF newer than the
 //! one it last used is available (key frame `i0`), it rebases, `F_i = G(S3DF_i0, I_i)`, otherwise
 //! `F_i = G(F_{i−1}, I_i)`. Realtime mode never waits for the slow encoder; lockstep waits for each key
-//! frame's S3DF; naive mode forwards VGGT's feature of every frame as is (no TFPNet). Every frame
+//! frame's S3DF; naive mode forwards VGGT's feature of every frame as is (no TFPNet); inline mode
+//! (the paper's measurement) runs VGGT itself on each key frame and uses its S3DF as that frame's
+//! feature, TFPNet on the frames between. Every frame
 //! yields one R3DF (source id, key-frame id; the gap is `source − key`); none is dropped silently —
 //! queue overflow is counted.
 
@@ -43,6 +45,12 @@ pub fn run(c: PipelineArgs) -> Result<()> {
         Some(stage::tfpnet(&c)?)
     };
     let (d, taps) = stage::feature_shape();
+    let vggt = if c.mode == Mode::Inline {
+        Some(stage::vggt(&c)?)
+    } else {
+        None
+    };
+    let vggt_taps: Vec<usize> = taps.iter().map(|&t| t as usize).collect();
     let tp = Transport::new(&c.ns()?, "fast-encoder")?;
     let mut frames = tp.subscriber::<FrameHeader>(
         Stream::Frames,
@@ -53,11 +61,14 @@ pub fn run(c: PipelineArgs) -> Result<()> {
         Mode::Realtime => (Stream::S3df.realtime_delivery(), ReadMode::Latest),
         _ => (c.delivery(Stream::S3df), ReadMode::Queue),
     };
-    let mut s3df = tp.subscriber::<TensorHeader>(
-        Stream::S3df,
-        s3df_mode,
-        PortOptions::default().delivery(s3df_delivery),
-    )?;
+    let mut s3df = match c.mode {
+        Mode::Inline => None,
+        _ => Some(tp.subscriber::<TensorHeader>(
+            Stream::S3df,
+            s3df_mode,
+            PortOptions::default().delivery(s3df_delivery),
+        )?),
+    };
     let mut out = tp.publisher::<TensorHeader>(
         Stream::R3df,
         PortOptions::new(stage::feature_bytes(&c)).delivery(c.delivery(Stream::R3df)),
@@ -95,32 +106,40 @@ pub fn run(c: PipelineArgs) -> Result<()> {
         let t0 = clock::monotonic_ns();
         let images = stage::images(&h, f.payload())?;
         drop(f);
-        // Rebase on a newer S3DF.
-        let fresh = match c.mode {
-            Mode::Realtime => s3df.try_next()?,
-            Mode::Lockstep if h.frame_id % c.key_period() == 0 => wait_s3df(&mut s3df, h.frame_id)?,
-            Mode::Naive => wait_s3df(&mut s3df, h.frame_id)?,
-            Mode::Lockstep => None,
-        };
-        if let Some(s) = fresh
-            && (key == NO_FRAME || s.header().source_frame_id > key)
-        {
-            key = s.header().source_frame_id;
-            prev = stage::read_tensor(&s)?;
+        let is_key = h.frame_id % c.key_period() == 0;
+        let feat = if let (Some(vggt), true) = (&vggt, is_key) {
+            // In line: this key frame's own S3DF is its feature.
+            key = h.frame_id;
             rebases += 1;
-            tracing::debug!(
-                frame = h.frame_id,
-                key,
-                gap = h.frame_id.saturating_sub(key),
-                "rebased on S3DF"
-            );
-        }
-        if shutdown::requested() {
-            break;
-        }
-        let feat = match &model {
-            Some(m) => m.forward(&prev, &images)?,
-            None => prev.clone(),
+            stage::s3df(vggt, &images, &vggt_taps)?
+        } else {
+            // Rebase on a newer S3DF.
+            let fresh = match (&mut s3df, c.mode) {
+                (None, _) => None,
+                (Some(s), Mode::Realtime) => s.try_next()?,
+                (Some(s), Mode::Lockstep | Mode::Naive) if is_key => wait_s3df(s, h.frame_id)?,
+                (Some(_), _) => None,
+            };
+            if let Some(s) = fresh
+                && (key == NO_FRAME || s.header().source_frame_id > key)
+            {
+                key = s.header().source_frame_id;
+                prev = stage::read_tensor(&s)?;
+                rebases += 1;
+                tracing::debug!(
+                    frame = h.frame_id,
+                    key,
+                    gap = h.frame_id.saturating_sub(key),
+                    "rebased on S3DF"
+                );
+            }
+            if shutdown::requested() {
+                break;
+            }
+            match &model {
+                Some(m) => m.forward(&prev, &images)?,
+                None => prev.clone(),
+            }
         };
         prev = feat.clone();
         let mut th = TensorHeader {

@@ -59,7 +59,7 @@ pub fn run(c: PipelineArgs) -> Result<()> {
         lat.hist
             .record_ns("policy.stale_steps_plus_one", stale as u64 + 1);
         // 448 bytes per chunk: a copy into shared memory is cheaper than managing a loan here.
-        out.send_copy(h, bytemuck::cast_slice(&chunk))?;
+        stage::sent(out.send_copy(h, bytemuck::cast_slice(&chunk)))?;
     }
     lat.finish(&c)?;
     Ok(())

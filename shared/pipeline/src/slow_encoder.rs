@@ -6,8 +6,6 @@
 use crate::config::{Mode, PipelineArgs};
 use crate::stage::{self, Latency};
 use anyhow::Result;
-use candle_core::Tensor;
-use r3dp_models::vggt::PATCH_START_IDX;
 use r3dp_schemas::{FrameHeader, Stage, Stream, TensorHeader, TensorKind, clock};
 use r3dp_transport::{PortOptions, ReadMode, Transport, shutdown};
 use std::time::Duration;
@@ -40,6 +38,10 @@ pub fn run(a: SlowArgs) -> Result<()> {
     anyhow::ensure!(
         !(a.schedule == Schedule::FreeRunning && c.mode != Mode::Realtime),
         "--schedule free-running only exists in realtime mode (lockstep and naive need fixed key frames)"
+    );
+    anyhow::ensure!(
+        c.mode != Mode::Inline,
+        "--mode inline runs VGGT inside the fast encoder: no slow-encoder process belongs in it"
     );
     let model = stage::vggt(c)?;
     let taps: Vec<usize> = model.config().dpt_taps.to_vec();
@@ -83,12 +85,7 @@ pub fn run(a: SlowArgs) -> Result<()> {
         let t0 = clock::monotonic_ns();
         let images = stage::images(&h, f.payload())?;
         drop(f);
-        let tokens = model.aggregator.forward(&images, &taps)?.layers;
-        let patches = tokens
-            .values()
-            .map(|t| t.narrow(1, PATCH_START_IDX, t.dim(1)? - PATCH_START_IDX))
-            .collect::<candle_core::Result<Vec<_>>>()?;
-        let s3df = Tensor::stack(&patches, 0)?;
+        let s3df = stage::s3df(&model, &images, &taps)?;
         let mut th = TensorHeader {
             kind: TensorKind::S3df as u32,
             source_frame_id: h.frame_id,

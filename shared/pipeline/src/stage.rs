@@ -8,8 +8,8 @@ use r3dp_models::policy::{EncoderConfig, HORIZON, ObsEncoder, Policy, Variant};
 use r3dp_models::prope::Camera;
 use r3dp_models::{conditional_unet1d, ddim, normalizer::MinMaxNormalizer, tfpnet, vggt};
 use r3dp_schemas::{FrameHeader, PixelFormat, Stage, TensorHeader, WireHeader, clock};
-use r3dp_telemetry::Histograms;
-use r3dp_transport::{Publisher, Received};
+use r3dp_telemetry::{Histograms, Memory};
+use r3dp_transport::{Publisher, Received, SendReport};
 
 /// The CPU VGGT preset: its taps are the S3DF taps.
 pub fn vggt_config() -> vggt::Config {
@@ -46,7 +46,7 @@ pub fn tfpnet(a: &PipelineArgs) -> Result<tfpnet::Tfpnet> {
 pub fn variant(a: &PipelineArgs) -> Variant {
     match a.mode {
         Mode::Naive => Variant::DpVggt,
-        Mode::Realtime | Mode::Lockstep => Variant::R3dp,
+        Mode::Realtime | Mode::Lockstep | Mode::Inline => Variant::R3dp,
     }
 }
 
@@ -150,6 +150,17 @@ pub fn cameras(h: &FrameHeader) -> Vec<Camera> {
         .collect()
 }
 
+/// The S3DF of one frame: VGGT's aggregator outputs at the `taps`, patch tokens only,
+/// `(taps, V, P, 2C)`.
+pub fn s3df(model: &vggt::Vggt, images: &Tensor, taps: &[usize]) -> Result<Tensor> {
+    let tokens = model.aggregator.forward(images, taps)?.layers;
+    let patches = tokens
+        .values()
+        .map(|t| t.narrow(1, vggt::PATCH_START_IDX, t.dim(1)? - vggt::PATCH_START_IDX))
+        .collect::<candle_core::Result<Vec<_>>>()?;
+    Ok(Tensor::stack(&patches, 0)?)
+}
+
 /// Sends `t` (f32) with `header` (its kind, frame ids and stage times set by the caller).
 pub fn send_tensor(
     publisher: &mut Publisher<TensorHeader>,
@@ -163,8 +174,21 @@ pub fn send_tensor(
     // One copy from candle's storage into shared memory; the consumer reads it in place.
     loan.payload_f32_mut()?.copy_from_slice(&data);
     *loan.header_mut() = header;
-    loan.send()?;
-    Ok(())
+    sent(loan.send())
+}
+
+/// A send's outcome for a stage loop: a lossless send abandoned because shutdown was requested is
+/// not an error — the loop sees the request next and exits through its normal path, so it still
+/// writes its histograms and exits 0.
+pub fn sent(r: r3dp_transport::Result<SendReport>) -> Result<()> {
+    match r {
+        Ok(_) => Ok(()),
+        Err(r3dp_transport::Error::Interrupted { service }) => {
+            tracing::debug!(%service, "send abandoned at shutdown");
+            Ok(())
+        }
+        Err(e) => Err(e.into()),
+    }
 }
 
 /// A received tensor as a candle tensor (one copy out of shared memory into candle's storage).
@@ -198,7 +222,16 @@ pub struct Latency {
     hang_after: Option<u64>,
     health: std::path::PathBuf,
     last_beat: std::time::Instant,
+    started: std::time::Instant,
+    shm_prefix: String,
+    /// Memory once the stage is ready (models built, ports open) and once warmed up.
+    mem_start: Option<Memory>,
+    mem_warm: Option<Memory>,
 }
+
+/// When the "warm" memory sample is taken: by then every buffer a stage grows on its first frames
+/// (candle's scratch tensors, histogram buckets, the loaned chunks touched) has been grown.
+const WARMUP: std::time::Duration = std::time::Duration::from_secs(60);
 
 impl Latency {
     /// Bookkeeping of `stage` for the pipeline `a`; writes the first heartbeat.
@@ -215,22 +248,47 @@ impl Latency {
             hang_after: a.fault_hang_after,
             health: a.out.join("health").join(format!("{stage}.json")),
             last_beat: std::time::Instant::now(),
+            started: std::time::Instant::now(),
+            shm_prefix: a
+                .ns()
+                .map(|ns| r3dp_transport::Transport::shm_prefix(&ns))
+                .unwrap_or_default(),
+            mem_start: None,
+            mem_warm: None,
         };
+        l.mem_start = Memory::sample(&l.shm_prefix);
         l.beat();
         l
     }
 
     fn beat(&mut self) {
-        let json = format!(
-            "{{\"stage\":\"{}\",\"pid\":{},\"t_ns\":{},\"produced\":{},\"rejected\":{},\"deadline_misses\":{},\"dropped\":{}}}",
+        let mut json = format!(
+            "{{\"stage\":\"{}\",\"pid\":{},\"t_ns\":{},\"uptime_s\":{:.1},\"produced\":{},\"rejected\":{},\"deadline_misses\":{},\"dropped\":{}",
             self.stage,
             std::process::id(),
             clock::monotonic_ns(),
+            self.started.elapsed().as_secs_f64(),
             self.produced,
             self.rejected,
             self.deadline_misses,
             self.dropped
         );
+        // ~0.1 ms for status + smaps, twice a second: negligible beside a frame.
+        let now = Memory::sample(&self.shm_prefix);
+        if self.mem_warm.is_none() && self.started.elapsed() >= WARMUP {
+            self.mem_warm = now;
+        }
+        for (prefix, m) in [
+            ("", now),
+            ("start_", self.mem_start),
+            ("warm_", self.mem_warm),
+        ] {
+            if let Some(m) = m {
+                json.push(',');
+                json += &m.json_fields(prefix);
+            }
+        }
+        json.push('}');
         if let Err(e) = r3dp_telemetry::write_atomic(&self.health, json.as_bytes()) {
             tracing::warn!(error = %e, "heartbeat not written");
         }

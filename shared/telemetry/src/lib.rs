@@ -5,6 +5,7 @@
 //!   serialises to JSON with each histogram in the standard compressed HdrHistogram V2 encoding
 //!   (base64), so a supervisor can merge the histograms of all its children without losing precision.
 //! - [`Summary`] rows (p50/p90/p99/p99.9/max/mean/count) render as a table or CSV.
+//! - [`Memory`] samples the process's resident set and shared-memory mappings for heartbeats.
 //!
 //! ```
 //! use r3dp_telemetry::Histograms;
@@ -17,9 +18,11 @@
 //! ```
 
 mod histograms;
+mod memory;
 mod report;
 
 pub use histograms::{Histograms, Summary};
+pub use memory::Memory;
 pub use report::{render_table, to_csv, write_atomic};
 
 use std::io::IsTerminal;

@@ -1,5 +1,6 @@
 //! The per-process transport: namespace → iceoryx2 config → node → typed ports.
 
+use crate::block::Block;
 use crate::{Delivery, Error, Namespace, Publisher, ReadMode, Result, Stream, Subscriber};
 use iceoryx2::config::Config;
 use iceoryx2::prelude::*;
@@ -11,8 +12,6 @@ use r3dp_schemas::WireHeader;
 use std::mem::ManuallyDrop;
 use std::path::PathBuf;
 
-/// Payload alignment of every stream: lets receivers view tensors as `&[f32]` (and SIMD loads) in place.
-const PAYLOAD_ALIGNMENT: usize = 64;
 /// Longest `root path + prefix` iceoryx2 can live with: it names event sockets
 /// `<root><prefix><u128 listener id>.event`, and a Unix socket path holds at most 107 bytes.
 const MAX_ROOT_AND_PREFIX: usize = 107 - 39 - ".event".len();
@@ -65,7 +64,7 @@ impl Default for PortOptions {
 
 /// The pub/sub service of a stream and its twin event service (same name).
 type Services<H> = (
-    publish_subscribe::PortFactory<ipc::Service, [u8], H>,
+    publish_subscribe::PortFactory<ipc::Service, [Block], H>,
     event::PortFactory<ipc::Service>,
 );
 
@@ -149,7 +148,7 @@ impl Transport {
             source: None,
         };
         let mut config = Config::default();
-        let prefix = format!("r3dp{:08x}_", fnv1a32(namespace.as_str().as_bytes()));
+        let prefix = Self::shm_prefix(namespace);
         config.global.prefix = FileName::new(prefix.as_bytes())
             .map_err(|e| bad(format!("prefix {prefix:?} is not a valid file name: {e:?}")))?;
         let root = Self::runtime_root().join(namespace.as_str());
@@ -192,7 +191,7 @@ impl Transport {
         }
         let mut out = Vec::new();
         walk(&Self::runtime_root().join(namespace.as_str()), &mut out);
-        let prefix = format!("r3dp{:08x}_", fnv1a32(namespace.as_str().as_bytes()));
+        let prefix = Self::shm_prefix(namespace);
         if let Ok(entries) = std::fs::read_dir("/dev/shm") {
             out.extend(
                 entries
@@ -205,6 +204,11 @@ impl Transport {
             );
         }
         out
+    }
+
+    /// Name prefix of `namespace`'s shared-memory segments in `/dev/shm`.
+    pub fn shm_prefix(namespace: &Namespace) -> String {
+        format!("r3dp{:08x}_", fnv1a32(namespace.as_str().as_bytes()))
     }
 
     fn runtime_root() -> PathBuf {
@@ -288,9 +292,8 @@ impl Transport {
         let pubsub = self
             .node
             .service_builder(&service_name)
-            .publish_subscribe::<[u8]>()
+            .publish_subscribe::<[Block]>()
             .user_header::<H>()
-            .payload_alignment(Alignment::new(PAYLOAD_ALIGNMENT).expect("64 is a power of two"))
             .enable_safe_overflow(safe_overflow)
             .subscriber_max_buffer_size(buffer)
             .history_size(history)

@@ -88,6 +88,13 @@ pub enum Error {
         /// Payload length.
         len: usize,
     },
+    /// A lossless send was abandoned because shutdown was requested while a subscriber was full.
+    /// Not a failure of the process: it is on its way out.
+    #[error("service {service:?}: send abandoned, shutdown requested")]
+    Interrupted {
+        /// iceoryx2 service name.
+        service: String,
+    },
     /// Installing the signal handlers failed.
     #[error("cannot install SIGINT/SIGTERM handlers")]
     Signal(#[source] std::io::Error),

@@ -32,6 +32,7 @@
 //! ```
 #![warn(missing_docs)]
 
+mod block;
 mod context;
 mod error;
 pub mod pattern;

@@ -1,5 +1,6 @@
 //! Typed zero-copy publisher: loan → write in place → send.
 
+use crate::block::{Block, blocks_for};
 use crate::{Delivery, Error, Result, shutdown};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::{Publisher as IoxPublisher, PublisherCreateError};
@@ -13,14 +14,14 @@ use r3dp_schemas::{SCHEMA_VERSION, WireHeader, clock};
 /// A publisher of `H`-headed byte payloads on one stream.
 pub struct Publisher<H: WireHeader> {
     service: String,
-    port: IoxPublisher<ipc::Service, [u8], H>,
+    port: IoxPublisher<ipc::Service, [Block], H>,
     notifier: Notifier<ipc::Service>,
     max_payload_bytes: usize,
     seq: u64,
     lossless: bool,
     unreached: u64,
     // Ports keep their service alive; the factory also answers `subscriber_count`.
-    pubsub: publish_subscribe::PortFactory<ipc::Service, [u8], H>,
+    pubsub: publish_subscribe::PortFactory<ipc::Service, [Block], H>,
     _event: event::PortFactory<ipc::Service>,
 }
 
@@ -39,7 +40,9 @@ pub struct SendReport {
 /// A loaned shared-memory chunk: write the header and payload, then [`Loan::send`].
 /// Dropping it without sending returns the chunk.
 pub struct Loan<'a, H: WireHeader> {
-    sample: SampleMut<ipc::Service, [u8], H>,
+    sample: SampleMut<ipc::Service, [Block], H>,
+    /// Payload bytes asked for (the chunk holds them rounded up to whole blocks).
+    len: usize,
     publisher: &'a mut Publisher<H>,
 }
 
@@ -60,7 +63,7 @@ fn lossless_backpressure(info: &BackpressureInfo) -> BackpressureAction {
 impl<H: WireHeader> Publisher<H> {
     pub(crate) fn create(
         service: String,
-        pubsub: publish_subscribe::PortFactory<ipc::Service, [u8], H>,
+        pubsub: publish_subscribe::PortFactory<ipc::Service, [Block], H>,
         event: event::PortFactory<ipc::Service>,
         delivery: Delivery,
         max_payload_bytes: usize,
@@ -69,7 +72,7 @@ impl<H: WireHeader> Publisher<H> {
         let build = || {
             let b = pubsub
                 .publisher_builder()
-                .initial_max_slice_len(max_payload_bytes.max(1))
+                .initial_max_slice_len(blocks_for(max_payload_bytes).max(1))
                 .allocation_strategy(AllocationStrategy::Static)
                 .max_loaned_samples(2);
             match delivery {
@@ -131,14 +134,15 @@ impl<H: WireHeader> Publisher<H> {
         }
         let uninit = self
             .port
-            .loan_slice_uninit(payload_bytes)
+            .loan_slice_uninit(blocks_for(payload_bytes))
             .map_err(|e| Error::io(&self.service, "loan", e))?;
         // SAFETY: the chunk lies in a mapped shared-memory segment, whose bytes are always initialised
         // (zero-filled by the kernel on first touch, an earlier payload afterwards), and every bit
-        // pattern is a valid `u8`. Skipping the zero-fill is what keeps a 4 MiB loan free.
+        // pattern is a valid `Block`. Skipping the zero-fill is what keeps a 4 MiB loan free.
         let sample = unsafe { uninit.assume_init() };
         Ok(Loan {
             sample,
+            len: payload_bytes,
             publisher: self,
         })
     }
@@ -200,24 +204,21 @@ impl<H: WireHeader> Loan<'_, H> {
 
     /// The payload bytes, in shared memory.
     pub fn payload_mut(&mut self) -> &mut [u8] {
-        self.sample.payload_mut()
+        &mut bytemuck::cast_slice_mut(self.sample.payload_mut())[..self.len]
     }
 
     /// The payload as `f32`, in place (the service aligns payloads to 64 bytes). Fails if the loan's
     /// length is not a multiple of 4.
     pub fn payload_f32_mut(&mut self) -> Result<&mut [f32]> {
-        let len = self.sample.payload().len();
-        bytemuck::try_cast_slice_mut(self.sample.payload_mut()).map_err(|_| Error::NotF32 {
-            service: self.publisher.service.clone(),
-            len,
-        })
+        let (len, service) = (self.len, self.publisher.service.clone());
+        bytemuck::try_cast_slice_mut(self.payload_mut()).map_err(|_| Error::NotF32 { service, len })
     }
 
     /// Stamps `meta` (schema version, sequence number, payload size, send time), sends, and wakes
     /// the waiting subscribers.
     pub fn send(mut self) -> Result<SendReport> {
         let seq = self.publisher.seq;
-        let payload_bytes = self.sample.payload().len() as u64;
+        let payload_bytes = self.len as u64;
         *self.sample.user_header_mut().meta_mut() = r3dp_schemas::MsgMeta {
             schema_version: SCHEMA_VERSION,
             header_bytes: size_of::<H>() as u32,
@@ -226,10 +227,16 @@ impl<H: WireHeader> Loan<'_, H> {
             t_send_ns: clock::monotonic_ns(),
         };
         let service = &self.publisher.service;
-        let subscribers = self
-            .sample
-            .send()
-            .map_err(|e| Error::io(service, "send", e))?;
+        let subscribers = self.sample.send().map_err(|e| {
+            // `lossless_backpressure` fails the send only once shutdown is requested.
+            if shutdown::requested() {
+                Error::Interrupted {
+                    service: service.clone(),
+                }
+            } else {
+                Error::io(service, "send", e)
+            }
+        })?;
         self.publisher.seq += 1;
         if self.publisher.lossless && subscribers < self.publisher.subscriber_count() {
             // iceoryx2 discards for a subscriber that exists but has not connected yet.

@@ -1,5 +1,6 @@
 //! Typed subscriber: in-order queue reads with drop counting, or latest-value reads.
 
+use crate::block::{BLOCK, Block};
 use crate::{Delivery, Error, Result, WaitStrategy, shutdown};
 use iceoryx2::port::listener::{Listener, ListenerWaitError};
 use iceoryx2::port::subscriber::Subscriber as IoxSubscriber;
@@ -40,7 +41,7 @@ pub struct SubscriberStats {
 /// A received sample, read in place from shared memory. Holding it holds one of the subscriber's
 /// two borrow slots; drop it before reading the next-but-one.
 pub struct Received<H: WireHeader> {
-    sample: Sample<ipc::Service, [u8], H>,
+    sample: Sample<ipc::Service, [Block], H>,
     payload_len: usize,
     service: Rc<str>,
 }
@@ -53,7 +54,7 @@ impl<H: WireHeader> Received<H> {
 
     /// The payload bytes the publisher filled.
     pub fn payload(&self) -> &[u8] {
-        &self.sample.payload()[..self.payload_len]
+        &bytemuck::cast_slice(self.sample.payload())[..self.payload_len]
     }
 
     /// The payload as `f32`, in place (no copy: the service aligns payloads to 64 bytes).
@@ -73,20 +74,20 @@ impl<H: WireHeader> Received<H> {
 /// A subscriber of `H`-headed byte payloads on one stream.
 pub struct Subscriber<H: WireHeader> {
     service: Rc<str>,
-    port: IoxSubscriber<ipc::Service, [u8], H>,
+    port: IoxSubscriber<ipc::Service, [Block], H>,
     listener: Listener<ipc::Service>,
     mode: ReadMode,
     strategy: WaitStrategy,
     stats: SubscriberStats,
     last: Option<(u128, u64)>,
-    _pubsub: publish_subscribe::PortFactory<ipc::Service, [u8], H>,
+    _pubsub: publish_subscribe::PortFactory<ipc::Service, [Block], H>,
     _event: event::PortFactory<ipc::Service>,
 }
 
 impl<H: WireHeader> Subscriber<H> {
     pub(crate) fn create(
         service: String,
-        pubsub: publish_subscribe::PortFactory<ipc::Service, [u8], H>,
+        pubsub: publish_subscribe::PortFactory<ipc::Service, [Block], H>,
         event: event::PortFactory<ipc::Service>,
         delivery: Delivery,
         mode: ReadMode,
@@ -146,19 +147,32 @@ impl<H: WireHeader> Subscriber<H> {
         self.port.has_samples().unwrap_or(false)
     }
 
-    fn receive_raw(&self) -> Result<Option<Sample<ipc::Service, [u8], H>>> {
+    fn receive_raw(&self) -> Result<Option<Sample<ipc::Service, [Block], H>>> {
         self.port
             .receive()
             .map_err(|e| Error::io(&self.service, "receive", e))
     }
 
     /// Validates a sample and updates the sequence bookkeeping.
-    fn accept(&mut self, sample: Sample<ipc::Service, [u8], H>) -> Result<Received<H>> {
+    fn accept(&mut self, sample: Sample<ipc::Service, [Block], H>) -> Result<Received<H>> {
         let meta = *sample.user_header().meta();
-        if let Err(source) = sample
+        let chunk_bytes = sample.payload().len() * BLOCK;
+        let checked = sample
             .user_header()
-            .validate_with_payload(sample.payload().len())
-        {
+            .validate_with_payload(chunk_bytes)
+            .and_then(|()| {
+                // A header claiming more than the chunk holds would make `payload()` read past it.
+                if meta.payload_bytes as usize > chunk_bytes {
+                    Err(r3dp_schemas::SchemaError::PayloadSize {
+                        header: H::NAME,
+                        expected: meta.payload_bytes as usize,
+                        actual: chunk_bytes,
+                    })
+                } else {
+                    Ok(())
+                }
+            });
+        if let Err(source) = checked {
             self.stats.rejected += 1;
             tracing::warn!(service = %self.service, seq = meta.seq, error = %source, "rejected sample");
             return Err(Error::BadSample {
