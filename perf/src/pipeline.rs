@@ -16,7 +16,7 @@
 use crate::plot::{self, Curve, Panel};
 use anyhow::{Context, Result, ensure};
 use r3dp_sim::{EnvConfig, Task, episode};
-use r3dp_supervisor::config::{Camera, Mode, Resolver, Source};
+use r3dp_supervisor::config::{Camera, Mode, Resolver, Source, StageKind};
 use r3dp_supervisor::{Outcome, Supervisor};
 use r3dp_telemetry::{Histograms, Summary, write_atomic};
 use std::fmt::Write as _;
@@ -38,6 +38,10 @@ pub struct Args {
     /// Only the own-process placement (skip the paper's in-line runs).
     #[arg(long)]
     no_inline: bool,
+    /// Leave the services unpinned (default: the slow encoder on the last core, every other
+    /// service on core 0, so the fast path has the same one core in every configuration).
+    #[arg(long)]
+    no_pin: bool,
     /// Samples per case of the transport benchmark run first into the same report; 0 skips it.
     #[arg(long, default_value_t = 1000)]
     transport_samples: usize,
@@ -112,17 +116,26 @@ fn ms(ns: f64) -> String {
     format!("{:.1}", ns / 1e6)
 }
 
-/// The recording to replay: the given one, or scripted episodes recorded once.
+/// The recording to replay: the given one, or scripted pick-place episodes (seeds 0, 1, …), recorded
+/// once, enough of them to last `--seconds` at 10 Hz.
 fn recording(a: &Args) -> Result<PathBuf> {
     let r = match a.recording.clone() {
         Some(r) => r,
         None => {
             let dir = a.out.join("pipeline-recording");
-            if !dir.exists() {
-                for seed in 0..12 {
-                    let path = dir.join(format!("pick-place-{seed:04}.mcap"));
-                    episode::record(Task::PickPlace, seed, EnvConfig::default(), &path, || {})?;
-                }
+            let wanted = (a.seconds * 10.0).ceil() as u64 + 10;
+            let (mut frames, mut seed) = (0u64, 0u64);
+            while frames < wanted {
+                let path = dir.join(format!("pick-place-{seed:04}.mcap"));
+                frames += if path.exists() {
+                    r3dp_sim::episode::Episode::read(&path)?.frames.len() as u64
+                } else {
+                    eprintln!("recording {} …", path.display());
+                    let meta =
+                        episode::record(Task::PickPlace, seed, EnvConfig::default(), &path, || {})?;
+                    u64::from(meta.steps) + 1
+                };
+                seed += 1;
             }
             dir
         }
@@ -172,6 +185,17 @@ pub fn run(a: Args) -> Result<()> {
             &Resolver::standard(&cwd),
         )?;
         c.set_mode(mode);
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        if !a.no_pin && cores >= 2 {
+            for n in &mut c.nodes {
+                let core = if n.stage == StageKind::SlowEncoder {
+                    cores - 1
+                } else {
+                    0
+                };
+                n.cpu_affinity = Some(vec![core]);
+            }
+        }
         let p = &mut c.pipeline;
         p.namespace = r3dp_schemas::Namespace::unique(&format!("perf{i}")).to_string();
         p.tau = tau;
@@ -298,17 +322,27 @@ fn render(runs: &[Run], a: &Args, transport_md: Option<&str>) -> String {
         .map(u64::to_string)
         .collect::<Vec<_>>()
         .join(",");
+    let flags = format!(
+        "{}{}",
+        if a.no_inline { " --no-inline" } else { "" },
+        if a.no_pin { " --no-pin" } else { "" }
+    );
     let mut s = format!(
         "# Pipeline latency: naive vs R3DP across τ\n\n\
          `cargo run --release -p r3dp-perf -- pipeline --seconds {} --taus {taus}{}` — the \
          service processes of each configuration through the supervisor, replaying the same scripted \
-         pick-place recording at 10 Hz; CPU presets, one thread per service, 2 cores. Obs encoder = \
+         pick-place recording at 10 Hz; CPU presets, one thread per service; {}. Obs encoder = \
          capture → fused embedding (`fuser.end_to_end`); action = capture → chunk \
          (`policy.end_to_end`); misses = outputs later than the 100 ms control period. ms.\n\n\
          | system | placement | obs p50 | obs p90 | obs p99 | obs p99.9 | obs max | obs mean | action p50 | action p99 | action mean | chunks | obs misses | action misses |\n\
          |---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
         a.seconds,
-        if a.no_inline { " --no-inline" } else { "" },
+        flags,
+        if a.no_pin {
+            "services unpinned"
+        } else {
+            "slow encoder pinned to the last core, every other service to core 0"
+        },
     );
     for r in runs {
         let (Some(o), Some(c)) = (

@@ -162,15 +162,13 @@ impl<H: WireHeader> Subscriber<H> {
             .validate_with_payload(chunk_bytes)
             .and_then(|()| {
                 // A header claiming more than the chunk holds would make `payload()` read past it.
-                if meta.payload_bytes as usize > chunk_bytes {
-                    Err(r3dp_schemas::SchemaError::PayloadSize {
+                (meta.payload_bytes as usize <= chunk_bytes)
+                    .then_some(())
+                    .ok_or(r3dp_schemas::SchemaError::PayloadSize {
                         header: H::NAME,
                         expected: meta.payload_bytes as usize,
                         actual: chunk_bytes,
                     })
-                } else {
-                    Ok(())
-                }
             });
         if let Err(source) = checked {
             self.stats.rejected += 1;
