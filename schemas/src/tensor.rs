@@ -88,6 +88,44 @@ pub enum Stage {
     Policy = 4,
 }
 
+impl Stage {
+    /// Every stage, in pipeline order.
+    pub const ALL: [Stage; 5] = [
+        Stage::Camera,
+        Stage::SlowEncoder,
+        Stage::FastEncoder,
+        Stage::Fuser,
+        Stage::Policy,
+    ];
+
+    /// The service's name: its `r3dp` subcommand and its node `path` in a pipeline config.
+    pub fn service_name(self) -> &'static str {
+        match self {
+            Stage::Camera => "camera",
+            Stage::SlowEncoder => "slow-encoder",
+            Stage::FastEncoder => "fast-encoder",
+            Stage::Fuser => "fuser",
+            Stage::Policy => "policy",
+        }
+    }
+
+    /// The prefix of the stage's metrics (`fast_encoder.compute`) and its histogram file's stem.
+    pub fn metric_name(self) -> &'static str {
+        match self {
+            Stage::Camera => "camera",
+            Stage::SlowEncoder => "slow_encoder",
+            Stage::FastEncoder => "fast_encoder",
+            Stage::Fuser => "fuser",
+            Stage::Policy => "policy",
+        }
+    }
+
+    /// The stage whose service is called `name`.
+    pub fn from_service_name(name: &str) -> Option<Stage> {
+        Self::ALL.into_iter().find(|s| s.service_name() == name)
+    }
+}
+
 /// Header of a feature tensor.
 ///
 /// Payload: `shape[..rank]` elements of `dtype`, C-contiguous. For S3DF / R3DF the shape is

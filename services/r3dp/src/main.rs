@@ -1,4 +1,6 @@
-//! `r3dp`: the user's entry point to the R3DP runtime.
+//! `r3dp`: the user's entry point to the R3DP runtime, and the one binary of every service: the
+//! supervisor starts each as `r3dp <service> --config RESOLVED.toml --node ID` (one binary links
+//! candle once instead of six times).
 //!
 //! Exit codes: 0 ok, 1 runtime failure, 2 usage or configuration error.
 
@@ -48,6 +50,31 @@ enum Cmd {
     /// Internal: the synthetic camera process of the demo.
     #[command(hide = true)]
     DemoCamera(demo::CameraArgs),
+    /// Service: the camera (frames out, action chunks in). Started by `r3dp up`.
+    Camera(r3dp_pipeline::camera::CameraArgs),
+    /// Service: the slow encoder (VGGT on key frames → S3DF). Started by `r3dp up`.
+    SlowEncoder(r3dp_pipeline::slow_encoder::SlowArgs),
+    /// Service: the fast encoder (TFPNet on every frame → R3DF). Started by `r3dp up`.
+    FastEncoder(r3dp_pipeline::ServiceArgs),
+    /// Service: the fuser (ResNet + MVFF with PRoPE → fused embedding). Started by `r3dp up`.
+    Fuser(r3dp_pipeline::ServiceArgs),
+    /// Service: the policy (DDIM → action chunk). Started by `r3dp up`.
+    Policy(r3dp_pipeline::ServiceArgs),
+}
+
+impl Cmd {
+    /// The name the process logs under: the service's, or `r3dp`.
+    fn log_name(&self) -> &'static str {
+        use r3dp_schemas::Stage;
+        match self {
+            Cmd::Camera(_) => Stage::Camera.service_name(),
+            Cmd::SlowEncoder(_) => Stage::SlowEncoder.service_name(),
+            Cmd::FastEncoder(_) => Stage::FastEncoder.service_name(),
+            Cmd::Fuser(_) => Stage::Fuser.service_name(),
+            Cmd::Policy(_) => Stage::Policy.service_name(),
+            _ => "r3dp",
+        }
+    }
 }
 
 #[derive(Subcommand)]
@@ -63,8 +90,9 @@ enum VggtCmd {
 }
 
 fn main() {
-    r3dp_telemetry::init("r3dp", r3dp_telemetry::LogFormat::from_env());
-    let result = match Cli::parse().cmd {
+    let cmd = Cli::parse().cmd;
+    r3dp_telemetry::init(cmd.log_name(), r3dp_telemetry::LogFormat::from_env());
+    let result = match cmd {
         Cmd::Up(a) => match up_cmd::up(a) {
             Ok(code) => std::process::exit(code),
             Err(e) => Err(e),
@@ -83,6 +111,11 @@ fn main() {
         Cmd::Vggt {
             cmd: VggtCmd::Run(a),
         } => vggt_cmd::run(a),
+        Cmd::Camera(a) => r3dp_pipeline::camera::run(a),
+        Cmd::SlowEncoder(a) => r3dp_pipeline::slow_encoder::run(a),
+        Cmd::FastEncoder(a) => r3dp_pipeline::fast_encoder::run(a),
+        Cmd::Fuser(a) => r3dp_pipeline::fuser::run(a),
+        Cmd::Policy(a) => r3dp_pipeline::policy::run(a),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

@@ -1,10 +1,9 @@
 //! `r3dp up [CONFIG]` and `r3dp check CONFIG`: the supervisor from the command line.
 
 use anyhow::Result;
-use r3dp_supervisor::config::Resolver;
-use r3dp_supervisor::{Config, ConfigError, Outcome, Supervisor};
-use std::path::{Path, PathBuf};
-use std::time::Duration;
+use r3dp_supervisor::config::{Overrides, Source};
+use r3dp_supervisor::{Config, Outcome, Supervisor};
+use std::path::PathBuf;
 
 #[derive(clap::Args)]
 pub struct UpArgs {
@@ -35,20 +34,6 @@ pub struct UpArgs {
 /// Exit code for configuration errors.
 pub const USAGE: i32 = 2;
 
-fn load(path: Option<&Path>) -> Result<Config, ConfigError> {
-    match path {
-        Some(p) => Config::load(p),
-        None => {
-            let cwd = std::env::current_dir().unwrap_or_else(|_| PathBuf::from("."));
-            r3dp_supervisor::config::parse(
-                "<embedded configs/default.toml>",
-                r3dp_supervisor::DEFAULT_CONFIG,
-                &Resolver::standard(&cwd),
-            )
-        }
-    }
-}
-
 /// Returns the process exit code.
 pub fn up(a: UpArgs) -> Result<i32> {
     if a.record.is_some() && a.tau.is_some() {
@@ -57,58 +42,45 @@ pub fn up(a: UpArgs) -> Result<i32> {
         );
         return Ok(USAGE);
     }
-    let text = match &a.config {
-        Some(p) => std::fs::read_to_string(p).unwrap_or_default(),
-        None => r3dp_supervisor::DEFAULT_CONFIG.to_owned(),
+    let overrides = Overrides {
+        namespace: a.namespace,
+        tau: a.tau,
+        duration: a.duration,
+        out: a.out,
+        ..Overrides::default()
     };
-    let mut config = match load(a.config.as_deref()) {
+    let config = Config::load_or_default(a.config.as_deref()).and_then(|mut c| {
+        c.apply(&overrides)?;
+        Ok(c)
+    });
+    let mut config = match config {
         Ok(c) => c,
         Err(e) => {
             eprintln!("error: {e}");
             return Ok(USAGE);
         }
     };
-    let p = &mut config.pipeline;
-    if let Some(d) = a.duration {
-        anyhow::ensure!(
-            d >= 0.0 && d.is_finite(),
-            "--duration must be ≥ 0 seconds, got {d}"
-        );
-        p.duration = (d > 0.0).then(|| Duration::from_secs_f64(d));
-    }
-    if let Some(ns) = a.namespace {
-        r3dp_schemas::Namespace::new(&ns)?;
-        p.namespace = ns;
-    }
-    if let Some(out) = a.out {
-        p.out = out;
-    }
-    if let Some(tau) = a.tau {
-        anyhow::ensure!(tau >= 1, "--tau must be at least 1");
-        p.tau = tau;
-    }
     r3dp_transport::shutdown::install()?;
+    let p = &config.pipeline;
     println!(
         "r3dp up: {} ({} mode, τ = {}, {} camera, {}) → {}",
         config.file,
         p.mode.as_str(),
         p.tau,
         match p.camera.source {
-            r3dp_supervisor::config::Source::Sim => format!("simulator {}", p.camera.task),
-            r3dp_supervisor::config::Source::Replay => "replay".into(),
-            r3dp_supervisor::config::Source::Synthetic => "synthetic".into(),
+            Source::Sim => format!("simulator {}", p.camera.task),
+            Source::Replay => "replay".into(),
+            Source::Synthetic => "synthetic".into(),
         },
-        p.duration.map_or("until Ctrl-C".into(), |d| format!(
-            "{:.0} s",
-            d.as_secs_f64()
-        )),
+        p.run_time()
+            .map_or("until Ctrl-C".into(), |d| format!("{:.0} s", d.as_secs_f64())),
         p.out.display()
     );
     let run = match &a.record {
         Some(path) => {
-            config.pipeline.extra_frame_readers = 1;
+            config.extra_frame_readers = 1;
             let (run, file) =
-                r3dp_supervisor::replay::run_recorded(&config, &text, path, a.record_digests)?;
+                r3dp_supervisor::replay::run_recorded(&config, path, a.record_digests)?;
             println!("session recorded to {}", file.display());
             run
         }

@@ -28,8 +28,9 @@ pub struct RunArgs {
     /// Seed of the random weights.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// DPT tap layers (default: the preset's; 4,11,17,23 for checkpoints).
-    #[arg(long, value_delimiter = ',', num_args = 4)]
+    /// DPT tap layers, four of them: `--taps 4 11 17 23` or `--taps 4,11,17,23` (default: the
+    /// preset's; 4,11,17,23 for checkpoints).
+    #[arg(long, value_delimiter = ',', num_args = 1..=4)]
     taps: Option<Vec<usize>>,
     /// Input safetensors with key `images`: [S, 3, H, W] f32 in [0, 1], H and W multiples of 14.
     #[arg(long)]
@@ -103,9 +104,21 @@ fn read_images(path: &Path) -> Result<Tensor> {
     Ok(images)
 }
 
+/// The four `--taps`, however they were separated (spaces, commas or both).
+fn dpt_taps(taps: Option<&[usize]>) -> Result<Option<[usize; 4]>> {
+    taps.map(|t| {
+        <[usize; 4]>::try_from(t).map_err(|_| {
+            anyhow::anyhow!(
+                "--taps needs exactly 4 layer ids (e.g. --taps 4,11,17,23), got {}: {t:?}",
+                t.len()
+            )
+        })
+    })
+    .transpose()
+}
+
 /// Loads the checkpoint (architecture from its shapes) or builds the preset with random weights.
-fn model(a: &RunArgs) -> Result<Vggt> {
-    let taps = a.taps.as_ref().map(|t| [t[0], t[1], t[2], t[3]]);
+fn model(a: &RunArgs, taps: Option<[usize; 4]>) -> Result<Vggt> {
     match &a.weights {
         Some(path) => {
             let (st, shapes) = checkpoint::shapes(path)?;
@@ -181,8 +194,9 @@ fn write_png(path: &Path, depth: &[f32], h: usize, w: usize) -> Result<()> {
 }
 
 pub fn run(a: RunArgs) -> Result<()> {
+    let taps = dpt_taps(a.taps.as_deref())?;
     let images = read_images(&a.images)?;
-    let net = model(&a)?;
+    let net = model(&a, taps)?;
     let layers: Vec<usize> = (0..net.config().depth).collect();
     let t0 = std::time::Instant::now();
     let out = net.forward(&images, &layers)?;
@@ -223,4 +237,61 @@ pub fn run(a: RunArgs) -> Result<()> {
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(clap::Parser)]
+    struct Cli {
+        #[command(flatten)]
+        run: RunArgs,
+    }
+
+    fn taps(args: &[&str]) -> std::result::Result<Option<[usize; 4]>, String> {
+        let argv = [
+            "vggt-run",
+            "--images",
+            "in.safetensors",
+            "--out",
+            "out.safetensors",
+        ];
+        let cli = Cli::try_parse_from(argv.iter().chain(args)).map_err(|e| e.to_string())?;
+        dpt_taps(cli.run.taps.as_deref()).map_err(|e| e.to_string())
+    }
+
+    #[test]
+    fn taps_accept_spaces_and_commas() {
+        let want = Ok(Some([4, 11, 17, 23]));
+        assert_eq!(taps(&["--taps", "4", "11", "17", "23"]), want);
+        assert_eq!(taps(&["--taps", "4,11,17,23"]), want);
+        assert_eq!(taps(&["--taps=4,11,17,23"]), want);
+        assert_eq!(taps(&["--taps", "4,11", "17,23"]), want);
+        // Options after the list still parse.
+        assert_eq!(
+            taps(&["--taps", "4", "11", "17", "23", "--seed", "3"]),
+            want
+        );
+        assert_eq!(taps(&[]), Ok(None));
+    }
+
+    #[test]
+    fn taps_must_be_four() {
+        for bad in [
+            &["--taps", "4,11,17"][..],
+            &["--taps", "4", "11"],
+            &["--taps", "1,2,3,4,5"],
+        ] {
+            let e = taps(bad).unwrap_err();
+            assert!(
+                e.contains("exactly 4") && e.contains("--taps"),
+                "{bad:?}: {e}"
+            );
+        }
+        // Five space-separated values: clap stops at four and rejects the fifth.
+        assert!(taps(&["--taps", "1", "2", "3", "4", "5"]).is_err());
+        assert!(taps(&["--taps", "4,x,17,23"]).is_err());
+    }
 }

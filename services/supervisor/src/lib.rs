@@ -7,14 +7,14 @@ pub mod replay;
 mod run;
 pub mod session;
 
-pub use config::{Config, ConfigError};
-pub use run::{Error, NodeReport, Outcome, RunReport, Status, Supervisor};
+pub use config::{Config, ConfigError, DEFAULT_CONFIG};
+pub use run::{
+    Error, NodeReport, Outcome, RunReport, Status, Stopped, Supervisor, terminate, terminate_all,
+};
 
 use r3dp_telemetry::Histograms;
 use std::fmt::Write as _;
 
-/// The embedded default: the simulator camera in closed loop, CPU presets, τ = 8, 20 s.
-pub const DEFAULT_CONFIG: &str = include_str!("../../../configs/default.toml");
 
 /// Merges the services' histogram files into `<out>/histograms.json` and renders the end-of-run
 /// report: the per-stage latency table, then restarts and counters per service.
@@ -51,22 +51,20 @@ pub fn report(config: &Config, run: &RunReport) -> Result<String, r3dp_telemetry
         "service", "restarts", "produced", "rejected", "deadline misses", "dropped"
     );
     for n in &run.nodes {
-        let get = |k: &str| {
+        let get = |f: fn(&r3dp_telemetry::Heartbeat) -> u64| {
             n.heartbeat
                 .as_ref()
-                .and_then(|h| h.get(k))
-                .and_then(serde_json::Value::as_u64)
-                .map_or("-".to_owned(), |v| v.to_string())
+                .map_or("-".to_owned(), |h| f(h).to_string())
         };
         let _ = writeln!(
             s,
             "{:<14} {:>8} {:>9} {:>9} {:>16} {:>8}",
             n.id,
             n.restarts,
-            get("produced"),
-            get("rejected"),
-            get("deadline_misses"),
-            get("dropped")
+            get(|h| h.produced),
+            get(|h| h.rejected),
+            get(|h| h.deadline_misses),
+            get(|h| h.dropped)
         );
     }
     let _ = write!(

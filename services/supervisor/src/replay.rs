@@ -2,12 +2,12 @@
 //! messages and compare every stage's outputs with the recorded ones.
 
 use crate::config::{self, Camera, Config, Mode, Resolver, Source};
+use r3dp_schemas::Stage;
 use crate::session::{self, Comparison, Recorder, Session, SessionInfo, Tolerance};
 use crate::{Outcome, Supervisor};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::Ordering;
-use std::time::Duration;
 
 /// Replay errors.
 #[derive(Debug, thiserror::Error)]
@@ -43,7 +43,8 @@ pub struct Replayed {
 }
 
 /// The config a session embeds, rebuilt to replay it: camera from the session itself, as fast as the
-/// pipeline takes frames, in a fresh namespace, writing under `out`.
+/// pipeline takes frames, in a fresh namespace, writing under `out` — every change an override, so
+/// every check runs again (the replay geometry against the session's frames included).
 pub fn replay_config(s: &Session, out: &Path, o: &Overrides) -> Result<Config, Error> {
     let cwd = std::env::current_dir().unwrap_or_else(|_| PathBuf::from("."));
     let mut c = config::parse(
@@ -51,33 +52,32 @@ pub fn replay_config(s: &Session, out: &Path, o: &Overrides) -> Result<Config, E
         &s.config,
         &Resolver::standard(&cwd),
     )?;
-    if !matches!(c.pipeline.mode, Mode::Lockstep | Mode::Naive) {
+    if !c.pipeline.mode.is_deterministic() {
         return Err(Error::NotDeterministic {
             path: s.path.clone(),
             mode: s.mode.clone(),
         });
     }
-    let p = &mut c.pipeline;
-    p.namespace = r3dp_schemas::Namespace::unique("replay").to_string();
-    p.out = out.to_owned();
-    p.duration = Some(Duration::from_secs(900));
-    p.camera = Camera {
+    let replay = Camera {
         source: Source::Replay,
-        task: p.camera.task.clone(),
+        task: c.pipeline.camera.task.clone(),
         sim_seed: 0,
-        replay: Some(s.path.clone()),
+        replay: Some(std::path::absolute(&s.path).unwrap_or_else(|_| s.path.clone())),
         speed: 0.0,
     };
-    p.extra_frame_readers = 1;
-    if let Some(t) = o.tau {
-        p.tau = t;
-    }
-    if let Some(seed) = o.seed {
-        p.seed = seed;
-    }
+    c.apply(&config::Overrides {
+        namespace: Some(r3dp_schemas::Namespace::unique("replay").to_string()),
+        out: Some(out.to_owned()),
+        duration: Some(900.0),
+        camera: Some(replay),
+        tau: o.tau,
+        seed: o.seed,
+        ..config::Overrides::default()
+    })?;
+    c.extra_frame_readers = 1;
     // The recording run may have bounded the camera; the replay plays the whole session.
     for n in &mut c.nodes {
-        if n.stage == config::StageKind::Camera {
+        if n.stage == Some(Stage::Camera) {
             strip_flag(&mut n.args, "--frames");
         }
     }
@@ -94,7 +94,6 @@ fn strip_flag(args: &mut Vec<String>, flag: &str) {
 /// frame it sent has its action chunk recorded.
 pub fn run_recorded(
     config: &Config,
-    config_text: &str,
     path: &Path,
     digests: bool,
 ) -> Result<(crate::RunReport, PathBuf), Error> {
@@ -104,7 +103,7 @@ pub fn run_recorded(
         &ns,
         path,
         SessionInfo {
-            config: config_text.to_owned(),
+            config: config.text.clone(),
             mode: config.pipeline.mode.as_str().to_owned(),
             tau: config.pipeline.tau,
             digests,
@@ -130,8 +129,8 @@ pub fn check(
     let recorded = Session::read(session)?;
     let config = replay_config(&recorded, &work.join("run"), o)?;
     let new_path = work.join("replay.mcap");
-    // The replay's own session embeds the *recorded* config, so blessing it keeps the recipe.
-    let (run, file) = run_recorded(&config, &recorded.config, &new_path, recorded.digests)?;
+    // The replay's own session embeds the *recorded* config text, so blessing it keeps the recipe.
+    let (run, file) = run_recorded(&config, &new_path, recorded.digests)?;
     if let Outcome::Failed(why) = run.outcome {
         return Err(Error::Failed(why));
     }

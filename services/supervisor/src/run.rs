@@ -2,6 +2,8 @@
 //! policy with doubling back-off, kill hung services, shut everything down on SIGINT/SIGTERM.
 
 use crate::config::{Config, Node, RestartPolicy};
+use r3dp_schemas::Stage;
+use r3dp_telemetry::Heartbeat;
 use crossbeam::channel::{Receiver, Sender, unbounded};
 use std::collections::VecDeque;
 use std::io::{BufRead, BufReader, Write};
@@ -56,8 +58,8 @@ pub enum Outcome {
 pub struct NodeReport {
     pub id: String,
     pub restarts: u32,
-    /// Last heartbeat's counters (absent if it never wrote one).
-    pub heartbeat: Option<serde_json::Value>,
+    /// Last heartbeat (absent if it never wrote one).
+    pub heartbeat: Option<Heartbeat>,
 }
 
 /// A finished run.
@@ -196,15 +198,11 @@ impl Service {
 
     /// CLOCK_MONOTONIC of the service's last heartbeat, if any.
     fn last_beat_ns(&self) -> Option<u64> {
-        self.heartbeat()?.get("t_ns")?.as_u64()
+        Some(self.heartbeat()?.t_ns)
     }
 
-    fn heartbeat(&self) -> Option<serde_json::Value> {
-        let dir = std::fs::read_dir(self.out.join("health")).ok()?;
-        let file = dir
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .find(|p| p.extension().is_some_and(|x| x == "json"))?;
-        serde_json::from_str(&std::fs::read_to_string(file).ok()?).ok()
+    fn heartbeat(&self) -> Option<Heartbeat> {
+        Heartbeat::read_dir(&self.out.join("health"))
     }
 
     fn signal(&self, sig: libc::c_int) {
@@ -268,6 +266,12 @@ impl Supervisor {
     /// As [`Supervisor::run`], also ending (as completed) once `done` says so.
     pub fn run_until(mut self, mut done: impl FnMut(&Status) -> bool) -> Result<RunReport, Error> {
         let start = Instant::now();
+        if let Err(e) = self.config.write_resolved() {
+            return Err(Error::Io {
+                path: self.config.resolved_path(),
+                source: std::io::Error::other(e.to_string()),
+            });
+        }
         let outcome = match self.start_all() {
             Ok(None) => self.watch(start, &mut done),
             Ok(Some(o)) => o,
@@ -294,7 +298,7 @@ impl Supervisor {
 
     /// Starts each service in order and waits for its `ready`.
     fn start_all(&mut self) -> Result<Option<Outcome>, Error> {
-        let timeout = self.config.pipeline.ready_timeout;
+        let timeout = Duration::from_secs_f64(self.config.pipeline.ready_timeout);
         for i in 0..self.services.len() {
             self.services[i].spawn(i, &self.tx)?;
             loop {
@@ -348,11 +352,11 @@ impl Supervisor {
     }
 
     fn watch(&mut self, start: Instant, done: &mut dyn FnMut(&Status) -> bool) -> Outcome {
-        let duration = self.config.pipeline.duration;
+        let duration = self.config.pipeline.run_time();
         loop {
             let status = Status {
                 camera_finished: self.services.iter().any(|s| {
-                    s.node.stage == crate::config::StageKind::Camera && s.state == State::Finished
+                    s.node.stage == Some(Stage::Camera) && s.state == State::Finished
                 }),
             };
             if done(&status) {
@@ -390,7 +394,9 @@ impl Supervisor {
                 return None;
             }
             State::Backoff { .. } | State::Finished => return None,
-            State::Starting { since } if since.elapsed() > self.config.pipeline.ready_timeout => {
+            State::Starting { since }
+                if since.elapsed().as_secs_f64() > self.config.pipeline.ready_timeout =>
+            {
                 tracing::error!(node = %s.node.id, "not ready in time after a restart; killing it");
                 s.signal(libc::SIGKILL);
             }
@@ -472,23 +478,14 @@ impl Supervisor {
 
     /// SIGTERM to every child, SIGKILL after a grace period, reap all, clean up iceoryx2 resources.
     fn stop_all(&mut self) {
-        for s in &self.services {
-            s.signal(libc::SIGTERM);
+        let mut children: Vec<&mut Child> =
+            self.services.iter_mut().filter_map(|s| s.child.as_mut()).collect();
+        for (i, stop) in terminate_all(&mut children, STOP_GRACE).into_iter().enumerate() {
+            if stop.killed {
+                tracing::warn!(child = i, "did not stop within 1.5 s of SIGTERM; killed");
+            }
         }
-        let deadline = Instant::now() + STOP_GRACE;
         for s in &mut self.services {
-            let Some(c) = s.child.as_mut() else { continue };
-            while Instant::now() < deadline {
-                if c.try_wait().ok().flatten().is_some() {
-                    break;
-                }
-                std::thread::sleep(Duration::from_millis(10));
-            }
-            if c.try_wait().ok().flatten().is_none() {
-                tracing::warn!(node = %s.node.id, "did not stop within 1.5 s of SIGTERM; killing it");
-                let _ = c.kill();
-            }
-            let _ = c.wait();
             s.child = None;
         }
         // Resources of anything that had to be killed: a node in the namespace cleans up dead ones.
@@ -498,4 +495,45 @@ impl Supervisor {
             drop(tp);
         }
     }
+}
+
+/// How one child stopped.
+#[derive(Debug, Clone, Copy)]
+pub struct Stopped {
+    /// Its exit status (`None` if it could not be reaped).
+    pub status: Option<ExitStatus>,
+    /// Whether it outlived the grace period and was SIGKILLed.
+    pub killed: bool,
+}
+
+/// Stops `child`: SIGTERM, then SIGKILL if it is still running after `grace`; reaps it.
+pub fn terminate(child: &mut Child, grace: Duration) -> Stopped {
+    terminate_all(&mut [child], grace)[0]
+}
+
+/// [`terminate`] for several children at once, with one shared grace period.
+pub fn terminate_all(children: &mut [&mut Child], grace: Duration) -> Vec<Stopped> {
+    for c in children.iter() {
+        // SAFETY: plain kill(2) on our own, not yet reaped, child.
+        unsafe {
+            libc::kill(c.id() as libc::pid_t, libc::SIGTERM);
+        }
+    }
+    let deadline = Instant::now() + grace;
+    children
+        .iter_mut()
+        .map(|c| {
+            let mut status = c.try_wait().ok().flatten();
+            while status.is_none() && Instant::now() < deadline {
+                std::thread::sleep(Duration::from_millis(10));
+                status = c.try_wait().ok().flatten();
+            }
+            let killed = status.is_none();
+            if killed {
+                let _ = c.kill();
+                status = c.wait().ok();
+            }
+            Stopped { status, killed }
+        })
+        .collect()
 }

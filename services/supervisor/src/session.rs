@@ -554,3 +554,159 @@ fn differ(x: &Body, y: &Body, tol: Tolerance, cmp: &mut Comparison, stage: &str)
         None
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use r3dp_recording::{Channel, Message};
+
+    /// A session in memory: one tensor message for frame 3 per `(topic, values)`, full payloads or
+    /// digests.
+    fn session(streams: &[(&str, &[f32])], digests: bool) -> Session {
+        let mut rec = Recording {
+            path: PathBuf::from("mem.mcap"),
+            ..Default::default()
+        };
+        for (id, (topic, values)) in (1u16..).zip(streams) {
+            let h = TensorHeader {
+                source_frame_id: 3,
+                keyframe_id: 0,
+                ..Default::default()
+            };
+            let payload: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+            let mut data = bytemuck::bytes_of(&h).to_vec();
+            if digests {
+                data.extend_from_slice(bytemuck::bytes_of(&Digest::of(&payload)));
+            } else {
+                data.extend_from_slice(&payload);
+            }
+            rec.channels.insert(
+                id,
+                Channel {
+                    id,
+                    topic: (*topic).into(),
+                    message_encoding: if digests {
+                        DIGEST_ENCODING
+                    } else {
+                        WIRE_ENCODING
+                    }
+                    .into(),
+                    schema_name: "r3dp.TensorHeader.v1".into(),
+                    schema_encoding: String::new(),
+                    schema_data: Vec::new(),
+                    metadata: BTreeMap::new(),
+                },
+            );
+            rec.messages.push(Message {
+                channel: id,
+                sequence: u32::from(id),
+                log_time: 0,
+                data,
+            });
+        }
+        Session {
+            path: PathBuf::from("mem.mcap"),
+            config: String::new(),
+            mode: "lockstep".into(),
+            tau: 8,
+            digests,
+            rec,
+        }
+    }
+
+    /// 256 values around ±0.5.
+    fn values() -> Vec<f32> {
+        (0..256).map(|i| 0.5 * (i as f32 * 0.37).sin()).collect()
+    }
+
+    const TOL: Tolerance = Tolerance {
+        max_abs: 1e-3,
+        min_cosine: 0.9999,
+    };
+
+    /// Compares a recording with `/s3df` = `/r3df` = [`values`] against a replay whose `/r3df` is
+    /// `replayed`, with `tol` on r3df (none: bit-exact).
+    fn check(replayed: &[f32], tol: Option<Tolerance>, digests: bool) -> Comparison {
+        let v = values();
+        let recorded = session(&[("/s3df", &v), ("/r3df", &v)], digests);
+        let replay = session(&[("/s3df", &v), ("/r3df", replayed)], digests);
+        let tolerance: BTreeMap<String, Tolerance> =
+            tol.map(|t| ("r3df".to_owned(), t)).into_iter().collect();
+        compare(&recorded, &replay, &tolerance).unwrap()
+    }
+
+    fn nudged(i: usize, by: f32) -> Vec<f32> {
+        let mut v = values();
+        v[i] += by;
+        v
+    }
+
+    #[test]
+    fn identical_sessions_pass_even_bit_exact() {
+        for digests in [false, true] {
+            let c = check(&values(), None, digests);
+            assert_eq!(c.first_divergence, None);
+            assert_eq!((c.compared["s3df"], c.compared["r3df"]), (1, 1));
+            assert_eq!(c.max_abs["r3df"], 0.0);
+        }
+    }
+
+    #[test]
+    fn a_perturbation_within_the_tolerance_passes_and_one_beyond_it_fails() {
+        // Element 8 is in the digest's sketch too (every 4th of 256 values).
+        for digests in [false, true] {
+            let within = check(&nudged(8, 5e-4), Some(TOL), digests);
+            assert_eq!(within.first_divergence, None, "digests {digests}");
+            let seen = within.max_abs["r3df"];
+            assert!((seen - 5e-4).abs() < 1e-6, "{seen}");
+
+            let beyond = check(&nudged(8, 5e-3), Some(TOL), digests);
+            let d = beyond.first_divergence.expect("5e-3 > max_abs 1e-3");
+            assert_eq!((d.stage.as_str(), d.frame), ("r3df", 3), "{d}");
+            assert!(d.what.contains("max |Δ| = 5.000e-3"), "{d}");
+            // The untouched stage is compared and clean.
+            assert_eq!(beyond.max_abs["s3df"], 0.0);
+        }
+        // Every value off by less than max_abs, but together too far in direction: the cosine
+        // bound catches it.
+        let small: Vec<f32> = values().iter().map(|x| x * 0.02).collect();
+        let recorded = session(&[("/r3df", &small)], false);
+        let wobbly: Vec<f32> = small
+            .iter()
+            .enumerate()
+            .map(|(i, x)| x + if i % 2 == 0 { 9e-4 } else { -9e-4 })
+            .collect();
+        let replay = session(&[("/r3df", &wobbly)], false);
+        let tol = BTreeMap::from([("r3df".to_owned(), TOL)]);
+        let c = compare(&recorded, &replay, &tol).unwrap();
+        let d = c.first_divergence.expect("cosine below 0.9999");
+        assert!(c.max_abs["r3df"] <= TOL.max_abs, "{}", c.max_abs["r3df"]);
+        assert!(d.what.contains("cosine = 0.99"), "{d}");
+    }
+
+    #[test]
+    fn bit_exact_mode_fails_on_any_perturbation() {
+        for digests in [false, true] {
+            let mut one_ulp = values();
+            one_ulp[8] = f32::from_bits(one_ulp[8].to_bits() + 1);
+            for replayed in [one_ulp, nudged(8, 5e-4)] {
+                let exact = Some(Tolerance::EXACT);
+                for tol in [None, exact] {
+                    let d = check(&replayed, tol, digests)
+                        .first_divergence
+                        .expect("bit-exact by default");
+                    assert_eq!(d.stage, "r3df", "{d}");
+                    assert!(d.what.contains("not bit-exact"), "{d}");
+                }
+            }
+        }
+        // A value outside the digest's sketch still fails bit-exact through the hash.
+        let d = check(&nudged(9, 5e-4), None, true).first_divergence;
+        assert!(d.is_some_and(|d| d.stage == "r3df"));
+        // …and is invisible to a tolerance on the sketch (documented digest behaviour).
+        assert_eq!(
+            check(&nudged(9, 5e-1), Some(TOL), true).first_divergence,
+            None
+        );
+    }
+}

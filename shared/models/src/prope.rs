@@ -402,6 +402,76 @@ mod tests {
         assert!(max_abs(&a, &b) < 1e-9, "{}", max_abs(&a, &b));
     }
 
+    /// Row `r` (of width `d`) of a flat buffer.
+    fn row(x: &[f64], r: usize, d: usize) -> &[f64] {
+        &x[r * d..(r + 1) * d]
+    }
+
+    /// The split pair `(u, w)` rotated by `delta` (counter-clockwise): `Rot(Δ)·(u, w)`.
+    fn rot(delta: f64, u: f64, w: f64) -> (f64, f64) {
+        let (s, c) = delta.sin_cos();
+        (c * u - s * w, s * u + c * w)
+    }
+
+    /// RoPE-only attention written out from its definition, independently of [`Prope`], for
+    /// `(b, heads, views · px·py, d)` f64 inputs. With `Rot(Δ)` rotating each split pair `(u_f, w_f)`
+    /// of a RoPE quarter (x: the third quarter, y: the last) by `Δ = (pos_i − pos_j) · 100^(−f/(d/8))`
+    /// (patch positions `x = t mod px`, `y = t div px` of token `t` of its view):
+    /// `logit_ij = (q_i·k_j over the first half + Σ q_i·Rot(Δ_ij)k_j over the quarters) / √d`,
+    /// `a = softmax_j(logit)`, `out_i = Σ_j a_ij v_j` on the first half and `Σ_j a_ij Rot(Δ_ij)v_j`
+    /// on the quarters. Relative offsets only, as RoPE promises.
+    fn rope_only_attention(q: &Tensor, k: &Tensor, v: &Tensor, px: usize, py: usize) -> Tensor {
+        let (b, h, s, d) = q.dims4().unwrap();
+        let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f64>().unwrap();
+        let (q, k, v) = (flat(q), flat(k), flat(v));
+        let (n, nf) = (px * py, d / 8);
+        let pos = |i: usize| ((i % n % px) as f64, (i % n / px) as f64);
+        let freq = |f: usize| 100f64.powf(-(f as f64) / nf as f64);
+        let mut out = vec![0.0; b * h * s * d];
+        for bh in 0..b * h {
+            for i in 0..s {
+                let qi = row(&q, bh * s + i, d);
+                let (xi, yi) = pos(i);
+                let quarters = |j: usize| {
+                    let (xj, yj) = pos(j);
+                    [(d / 2, xi - xj), (3 * d / 4, yi - yj)]
+                };
+                let logits: Vec<f64> = (0..s)
+                    .map(|j| {
+                        let kj = row(&k, bh * s + j, d);
+                        let mut l: f64 = (0..d / 2).map(|c| qi[c] * kj[c]).sum();
+                        for (at, delta) in quarters(j) {
+                            for f in 0..nf {
+                                let (u, w) = rot(delta * freq(f), kj[at + f], kj[at + nf + f]);
+                                l += qi[at + f] * u + qi[at + nf + f] * w;
+                            }
+                        }
+                        l / (d as f64).sqrt()
+                    })
+                    .collect();
+                let top = logits.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+                let e: Vec<f64> = logits.iter().map(|l| (l - top).exp()).collect();
+                let z: f64 = e.iter().sum();
+                let o = &mut out[(bh * s + i) * d..(bh * s + i + 1) * d];
+                for (j, ej) in e.iter().enumerate() {
+                    let a = ej / z;
+                    let vj = row(&v, bh * s + j, d);
+                    for (oc, vc) in o[..d / 2].iter_mut().zip(&vj[..d / 2]) {
+                        *oc += a * vc;
+                    }
+                    for (at, delta) in quarters(j) {
+                        for f in 0..nf {
+                            let (u, w) = rot(delta * freq(f), vj[at + f], vj[at + nf + f]);
+                            o[at + f] += a * u;
+                            o[at + nf + f] += a * w;
+                        }
+                    }
+                }
+            }
+        }
+        Tensor::from_vec(out, (b, h, s, d), &Device::Cpu).unwrap()
+    }
+
     #[test]
     fn identical_cameras_reduce_to_rope_only_attention() {
         let (q, k, v) = (
@@ -410,25 +480,19 @@ mod tests {
             rand(6, &[1, 2, 12, 16]),
         );
         let p = Prope::new(16, 3, 2, DType::F64, &Device::Cpu).unwrap();
-        let cam = rig(&core::array::from_fn(|i| {
-            core::array::from_fn(|j| f64::from(u8::from(i == j)))
-        }))[0][0];
+        // A camera with a non-trivial P: with both views the same, P_i·P_j⁻¹ = I and the projective
+        // half must drop out entirely.
+        let id: M4 =
+            core::array::from_fn(|i| core::array::from_fn(|j| f64::from(u8::from(i == j))));
+        let cam = rig(&id)[0][0];
         let same = Cameras::new(&[vec![cam, cam]], 42, 28, DType::F64, &Device::Cpu).unwrap();
         let got = p.attention(&q, &k, &v, &same).unwrap();
-        // RoPE-only: projective half untouched, RoPE on the quarters, plain attention.
-        let ident = Tensor::eye(4, DType::F64, &Device::Cpu)
-            .unwrap()
-            .reshape((1, 1, 4, 4))
-            .unwrap()
-            .repeat((1, 2, 1, 1))
-            .unwrap();
-        let rq = p.transform(&q, &ident, 2, false).unwrap();
-        let rk = p.transform(&k, &ident, 2, false).unwrap();
-        let rv = p.transform(&v, &ident, 2, false).unwrap();
-        let want = p
-            .transform(&attention(&rq, &rk, &rv).unwrap(), &ident, 2, true)
-            .unwrap();
+        let want = rope_only_attention(&q, &k, &v, 3, 2);
         assert!(max_abs(&got, &want) < 1e-9, "{}", max_abs(&got, &want));
+        // Not vacuous: two different cameras do not reduce to it.
+        let two = Cameras::new(&rig(&id), 42, 28, DType::F64, &Device::Cpu).unwrap();
+        let moved = p.attention(&q, &k, &v, &two).unwrap();
+        assert!(max_abs(&moved, &want) > 1e-3, "{}", max_abs(&moved, &want));
     }
 
     #[test]

@@ -9,7 +9,7 @@
 
 use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
-use std::io::{BufWriter, Write};
+use std::io::{BufWriter, Read, Write};
 use std::path::{Path, PathBuf};
 
 /// Message encoding of raw wire messages (header bytes, then payload).
@@ -30,7 +30,7 @@ pub enum Error {
         path: PathBuf,
         source: mcap::McapError,
     },
-    #[error("{path}: corrupt MCAP at byte offset {offset}: {what}")]
+    #[error("{path}: corrupt MCAP at {offset}: {what}")]
     Corrupt {
         path: PathBuf,
         offset: u64,
@@ -226,105 +226,13 @@ pub struct Recording {
 impl Recording {
     /// Reads and checks `path`: magic, every record, every chunk (CRC and decompression), the footer.
     pub fn read(path: &Path) -> Result<Self> {
-        let bytes = std::fs::read(path).map_err(|source| Error::Io {
-            path: path.to_owned(),
-            source,
-        })?;
-        Self::parse(path, &bytes)
+        let (mut src, len) = open(path)?;
+        Ok(walk(path, &mut src, len, |_, _| false)?.0)
     }
 
     /// Parses an in-memory MCAP file; `path` is for messages.
     pub fn parse(path: &Path, bytes: &[u8]) -> Result<Self> {
-        let magic = mcap::MAGIC;
-        let corrupt = |offset: usize, what: String| Error::Corrupt {
-            path: path.to_owned(),
-            offset: offset as u64,
-            what,
-        };
-        let truncated = |what: String| Error::Truncated {
-            path: path.to_owned(),
-            len: bytes.len() as u64,
-            what,
-        };
-        if bytes.len() < magic.len() {
-            return Err(truncated("shorter than the MCAP magic".into()));
-        }
-        if &bytes[..magic.len()] != magic {
-            return Err(corrupt(0, "not an MCAP file (bad magic)".into()));
-        }
-        let mut rec = Recording {
-            path: path.to_owned(),
-            ..Default::default()
-        };
-        let mut schemas = Schemas::new();
-        let mut pending: Vec<mcap::records::Channel> = Vec::new();
-        let mut at = magic.len();
-        loop {
-            let (op, body, end) = match next_record(bytes, at) {
-                Ok(r) => r,
-                Err(what) => return Err(truncated(what)),
-            };
-            let record = mcap::read::parse_record(op, body)
-                .map_err(|e| corrupt(at, format!("record opcode {op:#04x}: {e}")))?;
-            use mcap::records::Record as R;
-            match record {
-                R::Footer(_) => {
-                    if bytes.len() < end + magic.len() || &bytes[end..end + magic.len()] != magic {
-                        return Err(truncated(format!(
-                            "no closing magic after the footer at byte offset {at}"
-                        )));
-                    }
-                    break;
-                }
-                R::Chunk { header, data } => {
-                    let inner = decompress_chunk(&header, &data)
-                        .map_err(|what| corrupt(at, format!("chunk: {what}")))?;
-                    let mut k = 0;
-                    while k < inner.len() {
-                        let (op, body, next) = next_record(&inner, k).map_err(|what| {
-                            corrupt(at, format!("inside the chunk at {k} of its data: {what}"))
-                        })?;
-                        let r = mcap::read::parse_record(op, body).map_err(|e| {
-                            corrupt(
-                                at,
-                                format!("record {op:#04x} at {k} of the chunk's data: {e}"),
-                            )
-                        })?;
-                        collect(r, &mut schemas, &mut pending, &mut rec);
-                        k = next;
-                    }
-                }
-                r => collect(r, &mut schemas, &mut pending, &mut rec),
-            }
-            at = end;
-        }
-        for c in pending {
-            let (schema_name, schema_encoding, schema_data) =
-                schemas.get(&c.schema_id).cloned().unwrap_or_default();
-            rec.channels.insert(
-                c.id,
-                Channel {
-                    id: c.id,
-                    topic: c.topic,
-                    message_encoding: c.message_encoding,
-                    schema_name,
-                    schema_encoding,
-                    schema_data,
-                    metadata: c.metadata,
-                },
-            );
-        }
-        if let Some(m) = rec
-            .messages
-            .iter()
-            .find(|m| !rec.channels.contains_key(&m.channel))
-        {
-            return Err(Error::UnknownChannel {
-                path: path.to_owned(),
-                channel: m.channel,
-            });
-        }
-        Ok(rec)
+        Ok(walk(path, &mut &bytes[..], bytes.len() as u64, |_, _| false)?.0)
     }
 
     /// The channel named `topic`.
@@ -339,9 +247,186 @@ impl Recording {
     }
 }
 
+/// The first message on `topic` of the MCAP file at `path`, without reading the rest of the file:
+/// records are read and checked (chunk CRC and decompression included) only up to that message.
+/// `Ok(None)`: the whole file was read and checked and has no message on `topic`. The message is
+/// returned as recorded (no decoding of its data).
+pub fn first_message(path: &Path, topic: &str) -> Result<Option<Message>> {
+    let (mut src, len) = open(path)?;
+    let (mut rec, stopped) = walk(path, &mut src, len, |channels, rec| {
+        rec.messages.last().is_some_and(|m| {
+            channels
+                .iter()
+                .any(|c| c.id == m.channel && c.topic == topic)
+        })
+    })?;
+    Ok(if stopped {
+        rec.messages.pop()
+    } else {
+        rec.on(topic).next().cloned()
+    })
+}
+
+/// A buffered reader of `path` and the file's length.
+fn open(path: &Path) -> Result<(std::io::BufReader<File>, u64)> {
+    let io = |source| Error::Io {
+        path: path.to_owned(),
+        source,
+    };
+    let file = File::open(path).map_err(io)?;
+    let len = file.metadata().map_err(io)?.len();
+    Ok((std::io::BufReader::with_capacity(1 << 16, file), len))
+}
+
+/// Reads the `len` bytes of an MCAP file from `src`, front to back, checking every record, and
+/// collects what it holds. After each record `stop(channels seen so far, recording so far)` may end
+/// the walk early: then the result is what was read until there (`true`), not checked further.
+fn walk<R: Read>(
+    path: &Path,
+    src: &mut R,
+    len: u64,
+    mut stop: impl FnMut(&[mcap::records::Channel], &Recording) -> bool,
+) -> Result<(Recording, bool)> {
+    let magic = mcap::MAGIC;
+    let corrupt = |offset: u64, what: String| Error::Corrupt {
+        path: path.to_owned(),
+        offset,
+        what,
+    };
+    let truncated = |what: String| Error::Truncated {
+        path: path.to_owned(),
+        len,
+        what,
+    };
+    let io = |source| Error::Io {
+        path: path.to_owned(),
+        source,
+    };
+    // Reads exactly `n` bytes (`n` is at most what the file has left) into `buf`.
+    let read = |src: &mut R, n: u64, buf: &mut Vec<u8>| -> Result<()> {
+        buf.clear();
+        let got = src.by_ref().take(n).read_to_end(buf).map_err(io)?;
+        if got as u64 == n {
+            Ok(())
+        } else {
+            Err(io(std::io::ErrorKind::UnexpectedEof.into()))
+        }
+    };
+    let mut buf = Vec::new();
+    if len < magic.len() as u64 {
+        return Err(truncated("shorter than the MCAP magic".into()));
+    }
+    read(src, magic.len() as u64, &mut buf)?;
+    if buf != magic {
+        return Err(corrupt(0, "not an MCAP file (bad magic)".into()));
+    }
+    let mut rec = Recording {
+        path: path.to_owned(),
+        ..Default::default()
+    };
+    let mut schemas = Schemas::new();
+    let mut pending: Vec<mcap::records::Channel> = Vec::new();
+    let mut stopped = false;
+    let mut at = magic.len() as u64;
+    'records: loop {
+        if len - at < 9 {
+            return Err(truncated(format!(
+                "record header at byte offset {at} is cut off (no footer)"
+            )));
+        }
+        read(src, 9, &mut buf)?;
+        let op = buf[0];
+        let n = u64::from_le_bytes(buf[1..9].try_into().expect("8 bytes"));
+        let remain = len - at - 9;
+        if n > remain {
+            return Err(truncated(format!(
+                "record at byte offset {at} (opcode {op:#04x}) claims {n} bytes, {remain} remain"
+            )));
+        }
+        read(src, n, &mut buf)?;
+        let end = at + 9 + n;
+        let record = mcap::read::parse_record(op, &buf)
+            .map_err(|e| corrupt(at, format!("record opcode {op:#04x}: {e}")))?;
+        use mcap::records::Record as R;
+        match record {
+            R::Footer(_) => {
+                let closing = len - end >= magic.len() as u64 && {
+                    let mut tail = Vec::new();
+                    read(src, magic.len() as u64, &mut tail)?;
+                    tail == magic
+                };
+                if !closing {
+                    return Err(truncated(format!(
+                        "no closing magic after the footer at byte offset {at}"
+                    )));
+                }
+                break;
+            }
+            R::Chunk { header, data } => {
+                let inner = decompress_chunk(&header, &data)
+                    .map_err(|what| corrupt(at, format!("chunk: {what}")))?;
+                let mut k = 0;
+                while k < inner.len() {
+                    let (op, body, next) = next_record(&inner, k).map_err(|what| {
+                        corrupt(at, format!("inside the chunk at {k} of its data: {what}"))
+                    })?;
+                    let r = mcap::read::parse_record(op, body).map_err(|e| {
+                        corrupt(
+                            at,
+                            format!("record {op:#04x} at {k} of the chunk's data: {e}"),
+                        )
+                    })?;
+                    collect(r, &mut schemas, &mut pending, &mut rec);
+                    if stop(&pending, &rec) {
+                        stopped = true;
+                        break 'records;
+                    }
+                    k = next;
+                }
+            }
+            r => {
+                collect(r, &mut schemas, &mut pending, &mut rec);
+                if stop(&pending, &rec) {
+                    stopped = true;
+                    break 'records;
+                }
+            }
+        }
+        at = end;
+    }
+    for c in pending {
+        let (schema_name, schema_encoding, schema_data) =
+            schemas.get(&c.schema_id).cloned().unwrap_or_default();
+        rec.channels.insert(
+            c.id,
+            Channel {
+                id: c.id,
+                topic: c.topic,
+                message_encoding: c.message_encoding,
+                schema_name,
+                schema_encoding,
+                schema_data,
+                metadata: c.metadata,
+            },
+        );
+    }
+    if !stopped
+        && let Some(m) = rec
+            .messages
+            .iter()
+            .find(|m| !rec.channels.contains_key(&m.channel))
+    {
+        return Err(Error::UnknownChannel {
+            path: path.to_owned(),
+            channel: m.channel,
+        });
+    }
+    Ok((rec, stopped))
+}
+
 type Schemas = HashMap<u16, (String, String, Vec<u8>)>;
 
-/// The record at `at` of `buf`: opcode, body and the offset after it, or why it does not fit.
+/// The record at `at` of `buf` (a chunk's data): opcode, body and the offset after it, or why it does not fit.
 fn next_record(buf: &[u8], at: usize) -> std::result::Result<(u8, &[u8], usize), String> {
     if at + 9 > buf.len() {
         return Err(format!(
@@ -516,18 +601,94 @@ mod tests {
         assert!(e.contains("corrupt MCAP at byte offset"), "{e}");
     }
 
+    /// The byte offset a reader error reports (`… byte offset N …`), if any.
+    fn reported_offset(e: &str) -> Option<u64> {
+        let (_, rest) = e.split_once("byte offset ")?;
+        let digits: String = rest.chars().take_while(char::is_ascii_digit).collect();
+        digits.parse().ok()
+    }
+
     #[test]
-    fn no_single_byte_corruption_panics() {
+    fn every_single_byte_corruption_reads_cleanly_or_names_the_file_and_offset() {
         let dir = tempfile::tempdir().unwrap();
         let path = sample(dir.path());
         let bytes = std::fs::read(&path).unwrap();
+        let name = path.display().to_string();
+        let (mut ok, mut errors) = (0, 0);
         for i in (0..bytes.len()).step_by(7) {
             for flip in [0x01u8, 0x80, 0xff] {
                 let mut bad = bytes.clone();
                 bad[i] ^= flip;
-                // Either still readable or a clean error: never a panic or an abort.
-                let _ = Recording::parse(&path, &bad);
+                // Either still readable or a clean error: never a panic or an abort, and an error
+                // says which file and where.
+                match Recording::parse(&path, &bad) {
+                    Ok(_) => ok += 1,
+                    Err(e) => {
+                        errors += 1;
+                        let e = e.to_string();
+                        assert!(
+                            e.contains(&name),
+                            "byte {i} ^ {flip:#04x}: no file name: {e}"
+                        );
+                        let at = reported_offset(&e).unwrap_or_else(|| {
+                            panic!("byte {i} ^ {flip:#04x}: no byte offset: {e}")
+                        });
+                        assert!(
+                            at < bytes.len() as u64,
+                            "byte {i} ^ {flip:#04x}: offset {at} is past the end: {e}"
+                        );
+                    }
+                }
             }
         }
+        // The check has teeth: most flips are caught (the chunk CRC covers the messages).
+        assert!(errors > ok, "{errors} errors, {ok} clean reads");
+        assert!(reported_offset("x: corrupt MCAP at byte offset 17: y") == Some(17));
+        assert!(reported_offset("x: unknown channel id 3").is_none());
+    }
+
+    #[test]
+    fn first_message_stops_at_the_topic_and_agrees_with_a_full_read() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("two.mcap");
+        let mut w = Writer::create(&path).unwrap();
+        let schema = Schema::wire("r3dp.Test.v1", "u32 id");
+        let a = w
+            .channel("/a", schema, WIRE_ENCODING, &BTreeMap::new())
+            .unwrap();
+        let b = w
+            .channel("/b", schema, WIRE_ENCODING, &BTreeMap::new())
+            .unwrap();
+        w.channel("/empty", schema, WIRE_ENCODING, &BTreeMap::new())
+            .unwrap();
+        for i in 0..20u64 {
+            w.write(a, i, &[1, i as u8]).unwrap();
+            if i >= 5 {
+                w.write(b, i, &[2, i as u8]).unwrap();
+            }
+        }
+        w.finish().unwrap();
+        let full = Recording::read(&path).unwrap();
+        for topic in ["/a", "/b"] {
+            let m = first_message(&path, topic).unwrap().unwrap();
+            assert_eq!(Some(&m), full.on(topic).next(), "{topic}");
+        }
+        assert_eq!(first_message(&path, "/b").unwrap().unwrap().data, [2, 5]);
+        assert_eq!(first_message(&path, "/empty").unwrap(), None);
+        assert_eq!(first_message(&path, "/nowhere").unwrap(), None);
+        // It reads only as far as it needs: a file cut after the first chunk still gives `/a`'s
+        // first message, while a full read reports the truncation.
+        let sample = sample(dir.path());
+        let bytes = std::fs::read(&sample).unwrap();
+        let cut = dir.path().join("cut.mcap");
+        std::fs::write(&cut, &bytes[..bytes.len() - 40]).unwrap();
+        let m = first_message(&cut, "/frames").unwrap().unwrap();
+        assert_eq!((m.log_time, m.data.len()), (0, 4000));
+        let e = first_message(&cut, "/nowhere").unwrap_err().to_string();
+        assert!(e.contains("cut.mcap") && e.contains("truncated"), "{e}");
+        let e = first_message(&dir.path().join("missing.mcap"), "/a")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("missing.mcap"), "{e}");
     }
 }

@@ -1,11 +1,15 @@
 //! Telemetry for R3DP processes: log set-up and per-stage latency histograms.
 //!
 //! - [`init`] installs the `tracing` subscriber once per process (`RUST_LOG` filter, text or JSON).
-//! - [`Histograms`] keeps one HDR histogram per stage (nanoseconds, 3 significant digits). It
+//! - [`Histograms`] keeps one HDR histogram per stage (3 significant digits), each with its [`Unit`]:
+//!   nanoseconds ([`Histograms::record_ns`]) or plain counts ([`Histograms::record_count`]). It
 //!   serialises to JSON with each histogram in the standard compressed HdrHistogram V2 encoding
-//!   (base64), so a supervisor can merge the histograms of all its children without losing precision.
-//! - [`Summary`] rows (p50/p90/p99/p99.9/max/mean/count) render as a table or CSV.
+//!   (base64) and its unit, so a supervisor can merge the histograms of all its children without
+//!   losing precision.
+//! - [`Summary`] rows (p50/p90/p99/p99.9/max/mean/count) render as a table or CSV, times with a
+//!   time unit and counts as plain numbers.
 //! - [`Memory`] samples the process's resident set and shared-memory mappings for heartbeats.
+//! - [`Heartbeat`] is the service heartbeat written to `<out>/health/<stage>.json`.
 //!
 //! ```
 //! use r3dp_telemetry::Histograms;
@@ -17,11 +21,13 @@
 //! assert!((49_900..=50_100).contains(&s.p50_ns));
 //! ```
 
+mod heartbeat;
 mod histograms;
 mod memory;
 mod report;
 
-pub use histograms::{Histograms, Summary};
+pub use heartbeat::Heartbeat;
+pub use histograms::{Histograms, Summary, Unit};
 pub use memory::Memory;
 pub use report::{render_table, to_csv, write_atomic};
 
@@ -39,6 +45,14 @@ pub enum Error {
         /// Stage name.
         stage: String,
         /// Why.
+        why: String,
+    },
+    /// A file (e.g. a heartbeat) could not be read or parsed.
+    #[error("reading {path}: {why}")]
+    Read {
+        /// The file.
+        path: String,
+        /// What went wrong.
         why: String,
     },
     /// Writing a report file failed.

@@ -7,8 +7,8 @@
 
 use std::fmt::Write as _;
 
-/// One sample, KiB.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+/// One sample, KiB. Serialises as a flat object of its fields (`rss_kib`, …).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct Memory {
     /// Resident set now (`VmRSS`).
     pub rss_kib: u64,

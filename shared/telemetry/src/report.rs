@@ -1,6 +1,6 @@
 //! Tables, CSV, and atomic file writes.
 
-use crate::{Error, Summary};
+use crate::{Error, Summary, Unit};
 use std::io::Write;
 use std::path::Path;
 
@@ -17,23 +17,38 @@ fn fmt_ns(ns: f64) -> String {
     }
 }
 
-/// An aligned text table: stage, count, p50, p90, p99, p99.9, max, mean.
+/// One cell of a table row: times with a unit that fits, counts as plain numbers.
+fn fmt_value(unit: Unit, v: f64, integral: bool) -> String {
+    match unit {
+        Unit::Nanoseconds => fmt_ns(v),
+        Unit::Count if integral => format!("{v:.0}"),
+        Unit::Count => format!("{v:.2}"),
+    }
+}
+
+/// An aligned text table: stage, unit ("time": each cell carries its ns/µs/ms/s suffix; "count":
+/// plain numbers), samples (count), p50, p90, p99, p99.9, max, mean.
 pub fn render_table(rows: &[Summary]) -> String {
     let header = [
-        "stage", "count", "p50", "p90", "p99", "p99.9", "max", "mean",
+        "stage", "unit", "count", "p50", "p90", "p99", "p99.9", "max", "mean",
     ];
-    let cells: Vec<[String; 8]> = rows
+    let cells: Vec<[String; 9]> = rows
         .iter()
         .map(|r| {
+            let v = |x: u64| fmt_value(r.unit, x as f64, true);
             [
                 r.stage.clone(),
+                match r.unit {
+                    Unit::Nanoseconds => "time".into(),
+                    Unit::Count => "count".into(),
+                },
                 r.count.to_string(),
-                fmt_ns(r.p50_ns as f64),
-                fmt_ns(r.p90_ns as f64),
-                fmt_ns(r.p99_ns as f64),
-                fmt_ns(r.p999_ns as f64),
-                fmt_ns(r.max_ns as f64),
-                fmt_ns(r.mean_ns),
+                v(r.p50_ns),
+                v(r.p90_ns),
+                v(r.p99_ns),
+                v(r.p999_ns),
+                v(r.max_ns),
+                fmt_value(r.unit, r.mean_ns, false),
             ]
         })
         .collect();
@@ -66,9 +81,10 @@ pub fn render_table(rows: &[Summary]) -> String {
     out
 }
 
-/// CSV with a header line; times in ns.
+/// CSV with a header line: `stage,unit,count,p50,p90,p99,p999,max,mean`, the values raw in the
+/// row's `unit` (`ns` or `count`); `count` is the number of samples.
 pub fn to_csv(rows: &[Summary]) -> String {
-    let mut out = String::from("stage,count,p50_ns,p90_ns,p99_ns,p999_ns,max_ns,mean_ns\n");
+    let mut out = String::from("stage,unit,count,p50,p90,p99,p999,max,mean\n");
     for r in rows {
         // Stage names are ours (no commas), but quote defensively.
         let stage = if r.stage.contains([',', '"']) {
@@ -76,9 +92,13 @@ pub fn to_csv(rows: &[Summary]) -> String {
         } else {
             r.stage.clone()
         };
+        let mean = match r.unit {
+            Unit::Nanoseconds => format!("{:.1}", r.mean_ns),
+            Unit::Count => format!("{:.3}", r.mean_ns),
+        };
         out.push_str(&format!(
-            "{stage},{},{},{},{},{},{},{:.1}\n",
-            r.count, r.p50_ns, r.p90_ns, r.p99_ns, r.p999_ns, r.max_ns, r.mean_ns
+            "{stage},{},{},{},{},{},{},{},{mean}\n",
+            r.unit, r.count, r.p50_ns, r.p90_ns, r.p99_ns, r.p999_ns, r.max_ns
         ));
     }
     out
@@ -120,6 +140,7 @@ mod tests {
     fn row(stage: &str, p50: u64) -> Summary {
         Summary {
             stage: stage.into(),
+            unit: Unit::Nanoseconds,
             count: 3,
             p50_ns: p50,
             p90_ns: p50 * 2,
@@ -143,7 +164,56 @@ mod tests {
     #[test]
     fn csv_round_numbers() {
         let c = to_csv(&[row("a", 10)]);
-        assert_eq!(c.lines().nth(1).unwrap(), "a,3,10,20,30,40,50,10.0");
+        assert_eq!(
+            c.lines().next().unwrap(),
+            "stage,unit,count,p50,p90,p99,p999,max,mean"
+        );
+        assert_eq!(c.lines().nth(1).unwrap(), "a,ns,3,10,20,30,40,50,10.0");
+    }
+
+    #[test]
+    fn count_rows_are_plain_numbers_without_a_time_unit() {
+        let mut h = crate::Histograms::new();
+        for n in [6u64, 6, 6, 7] {
+            h.record_count("fast_encoder.gap_frames", n);
+        }
+        h.record_ns("policy.compute", 900);
+        let rows = h.summaries();
+        let t = render_table(&rows);
+        let lines: Vec<_> = t.lines().collect();
+        assert!(lines[0].contains("unit"), "{t}");
+        let count: Vec<_> = lines[2].split_whitespace().collect();
+        assert_eq!(
+            count,
+            [
+                "fast_encoder.gap_frames",
+                "count",
+                "4",
+                "6",
+                "7",
+                "7",
+                "7",
+                "7",
+                "6.25"
+            ],
+            "{t}"
+        );
+        for unit in ["ns", "µs", "ms", " s"] {
+            assert!(!lines[2].contains(unit), "{t}");
+        }
+        assert!(
+            lines[3].contains("time") && lines[3].contains("900 ns"),
+            "{t}"
+        );
+        let c = to_csv(&rows);
+        assert_eq!(
+            c.lines().nth(1).unwrap(),
+            "fast_encoder.gap_frames,count,4,6,7,7,7,7,6.250"
+        );
+        assert_eq!(
+            c.lines().nth(2).unwrap(),
+            "policy.compute,ns,1,900,900,900,900,900,900.0"
+        );
     }
 
     #[test]

@@ -1,0 +1,256 @@
+//! The camera stage: publishes multi-view frames with `K`, `T_cw`, capture time and proprio at a fixed
+//! rate with consecutive ids, and executes the policy's chunks: a step whose due time has passed when
+//! its chunk arrives is stale and skipped (Diffusion Policy's latency rule). Sources, one module each:
+//! [`sim`] (the built-in simulator in closed loop; on simulated time in the deterministic modes),
+//! [`replay`] (MCAP recordings) and [`synthetic`] (a moving pattern for tests).
+
+pub mod replay;
+pub mod sim;
+pub mod synthetic;
+
+use crate::monitor::Monitor;
+use crate::{ServiceArgs, wire};
+use anyhow::{Result, ensure};
+use r3dp_schemas::{ActionChunkHeader, FrameHeader, PixelFormat, Stage, Stream, clock};
+use r3dp_settings::{Mode, Pipeline, Source};
+use r3dp_transport::{PortOptions, ReadMode, Subscriber, Transport, pattern, shutdown};
+use sim::{Due, SimSource};
+use std::hash::Hasher;
+use std::time::{Duration, Instant};
+
+/// Camera options beside the config.
+#[derive(Debug, Clone, clap::Args)]
+pub struct CameraArgs {
+    #[command(flatten)]
+    pub service: ServiceArgs,
+    /// Frames to publish; 0 = until SIGTERM (or the end of a replay).
+    #[arg(long, default_value_t = 0)]
+    pub frames: u64,
+    /// Frame readers (slow-encoder, fast-encoder, fuser, a recorder) to wait for before the first
+    /// frame. Default: the mode's services (3; 2 in inline mode). The supervisor counts them from the
+    /// config's `inputs`.
+    #[arg(long)]
+    pub wait_subscribers: Option<usize>,
+}
+
+/// Counts the chunks' steps against the clock in use: a step already due when its chunk arrives is
+/// stale. On simulated time the world waits for the chunk, so only step 0 — due at the observation
+/// itself — is ever stale.
+#[derive(Default)]
+struct Executor {
+    executed: u64,
+    stale: u64,
+    chunks: u64,
+}
+
+impl Executor {
+    fn execute(&mut self, h: &ActionChunkHeader, sim_frame: Option<u64>, lat: &mut Monitor) {
+        let now = clock::monotonic_ns();
+        lat.record_ns("action_latency", now.saturating_sub(h.t_obs_ns));
+        let late = match sim_frame {
+            // The next transition leads to frame `f + 1` and applies step `f + 1 − obs`.
+            Some(f) => (f + 1).saturating_sub(h.obs_frame_id).min(u64::from(h.horizon)),
+            None => (0..h.horizon).filter(|&k| h.step_time_ns(k) <= now).count() as u64,
+        };
+        self.stale += late;
+        self.executed += u64::from(h.horizon) - late;
+        self.chunks += 1;
+    }
+}
+
+/// The action chunks coming back, executed as they arrive.
+struct Chunks {
+    actions: Subscriber<ActionChunkHeader>,
+    exec: Executor,
+    /// Newest chunk's observation frame.
+    newest: Option<u64>,
+    simulated: bool,
+}
+
+impl Chunks {
+    /// Executes one chunk if there is one (waiting up to `wait`), `id` frames having been sent;
+    /// whether there was one.
+    fn take(
+        &mut self,
+        wait: Option<Duration>,
+        id: u64,
+        source: &mut FrameSource,
+        lat: &mut Monitor,
+    ) -> Result<bool> {
+        let got = match wait {
+            Some(w) => self.actions.wait_next(w)?,
+            None => self.actions.try_next()?,
+        };
+        let Some(c) = got else { return Ok(false) };
+        let sim_frame = self.simulated.then(|| id.saturating_sub(1));
+        self.exec.execute(c.header(), sim_frame, lat);
+        source.offer(c.header(), c.payload(), lat);
+        self.newest = self.newest.max(Some(c.header().obs_frame_id));
+        Ok(true)
+    }
+}
+
+/// A frame source behind one interface.
+enum FrameSource {
+    Synthetic,
+    Sim(Box<SimSource>),
+    Replay(replay::ReplaySource),
+}
+
+impl FrameSource {
+    fn open(p: &Pipeline) -> Result<Self> {
+        Ok(match p.camera.source {
+            Source::Synthetic => Self::Synthetic,
+            Source::Sim => Self::Sim(Box::new(SimSource::open(p)?)),
+            Source::Replay => Self::Replay(replay::ReplaySource::open(p)?),
+        })
+    }
+
+    /// Writes frame `id` into `payload` and returns its header, or `None` when a replay is over.
+    fn next(
+        &mut self,
+        p: &Pipeline,
+        id: u64,
+        due: Instant,
+        simulated: bool,
+        payload: &mut [u8],
+    ) -> Result<Option<FrameHeader>> {
+        match self {
+            Self::Synthetic => {
+                sleep_until(due);
+                Ok(Some(synthetic::frame(p, id, payload)))
+            }
+            Self::Sim(sim) => {
+                sleep_until(due);
+                let now = clock::monotonic_ns();
+                let at = if simulated {
+                    Due::Frame(id)
+                } else {
+                    Due::WallNs(now)
+                };
+                Ok(Some(sim.frame(id, at, now, payload)?))
+            }
+            Self::Replay(r) => r.next(p, id, payload),
+        }
+    }
+
+    /// Offers a received chunk to the source (the simulator executes it).
+    fn offer(&mut self, h: &ActionChunkHeader, payload: &[u8], lat: &mut Monitor) {
+        if let Self::Sim(sim) = self
+            && !sim.offer(h, payload)
+        {
+            lat.rejected += 1;
+            tracing::error!(
+                frame = h.obs_frame_id,
+                "action chunk with action_dim {} rejected: the simulator takes {}",
+                h.action_dim,
+                r3dp_sim::ACTION_DIM
+            );
+        }
+    }
+
+    fn report(&self) -> String {
+        match self {
+            Self::Sim(s) => s.report(),
+            Self::Replay(r) => r.report(),
+            Self::Synthetic => String::new(),
+        }
+    }
+}
+
+pub(crate) fn sleep_until(t: Instant) {
+    if let Some(wait) = t.checked_duration_since(Instant::now()) {
+        std::thread::sleep(wait);
+    }
+}
+
+/// The frame readers a mode runs: slow-encoder (not in inline mode), fast-encoder, fuser.
+fn default_readers(mode: Mode) -> usize {
+    if mode == Mode::Inline { 2 } else { 3 }
+}
+
+/// Runs the camera until `frames` are sent (then lingers to execute the last chunks) or SIGTERM.
+pub fn run(a: CameraArgs) -> Result<()> {
+    let s = a.service.load(Stage::Camera)?;
+    let p = &s.settings;
+    let mut source = FrameSource::open(p)?;
+    // The deterministic modes run a simulator on simulated time: the world waits for each chunk.
+    let simulated = p.mode.is_deterministic() && matches!(source, FrameSource::Sim(_));
+    let tp = Transport::new(&p.ns()?, "camera")?;
+    let mut probe = pattern::frame_header(0, p.views, p.height, p.width, p.proprio_dim);
+    probe.pixel_format = PixelFormat::Rgb8Planar as u32;
+    let bytes = r3dp_schemas::WireHeader::payload_bytes(&probe)?;
+    let mut frames = tp.publisher::<FrameHeader>(
+        Stream::Frames,
+        PortOptions::new(bytes).delivery(p.delivery(Stream::Frames)),
+    )?;
+    let actions = tp.subscriber::<ActionChunkHeader>(
+        Stream::Actions,
+        ReadMode::Queue,
+        PortOptions::default().delivery(p.delivery(Stream::Actions)),
+    )?;
+    let readers = a.wait_subscribers.unwrap_or(default_readers(p.mode));
+    ensure!(
+        frames.wait_for_subscribers(readers, Duration::from_secs(120))?,
+        "only {} of {readers} subscribers appeared within 120 s",
+        frames.subscriber_count(),
+    );
+    println!("ready");
+    let mut lat = Monitor::new(&s);
+    // Frames as they were seen (pixels + proprio, no times): equal digests, equal episodes.
+    let mut digest = std::collections::hash_map::DefaultHasher::new();
+    let period = p.period();
+    let start = Instant::now();
+    let mut id = 0u64;
+    let mut chunks = Chunks {
+        actions,
+        exec: Executor::default(),
+        newest: None,
+        simulated,
+    };
+    while !shutdown::requested() && (a.frames == 0 || id < a.frames) {
+        lat.tick();
+        if simulated && id > 0 {
+            // Simulated time: the transition to frame `id` waits for the chunk of frame `id − 1`.
+            let mut since = Instant::now();
+            while !shutdown::requested() && chunks.newest.is_none_or(|n| n + 1 < id) {
+                chunks.take(Some(Duration::from_millis(50)), id, &mut source, &mut lat)?;
+                lat.tick();
+                if since.elapsed() > Duration::from_secs(10) {
+                    tracing::warn!(frame = id - 1, "still waiting for the frame's action chunk");
+                    since = Instant::now();
+                }
+            }
+            if shutdown::requested() {
+                break;
+            }
+        }
+        let mut loan = frames.loan(bytes)?;
+        let due = start + period.mul_f64(id as f64);
+        let Some(h) = source.next(p, id, due, simulated, loan.payload_mut())? else {
+            break;
+        };
+        digest.write(&loan.payload_mut()[..h.proprio_offset() + 4 * h.proprio_len as usize]);
+        *loan.header_mut() = h;
+        wire::sent(loan.send())?;
+        id += 1;
+        lat.produced += 1;
+        while chunks.take(None, id, &mut source, &mut lat)? {}
+    }
+    // Execute the chunks still in flight for a moment, so the last frames' actions are counted.
+    let until = Instant::now() + Duration::from_secs(2);
+    while !shutdown::requested() && Instant::now() < until && chunks.exec.chunks < id {
+        chunks.take(Some(Duration::from_millis(50)), id, &mut source, &mut lat)?;
+    }
+    let exec = &chunks.exec;
+    lat.finish()?;
+    println!(
+        "sent {id} frames (digest {:016x}); {} chunks, {} steps executed, {} stale steps skipped{}",
+        digest.finish(),
+        exec.chunks,
+        exec.executed,
+        exec.stale,
+        source.report()
+    );
+    Ok(())
+}

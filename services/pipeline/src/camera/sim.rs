@@ -1,0 +1,188 @@
+//! The simulator in closed loop: each control period it applies the newest chunk's step that is due,
+//! steps the physics and renders both views.
+//!
+//! "Due" is measured on one of two clocks. On the wall clock (realtime mode) step `k` of a chunk is
+//! due at `t_obs + k·dt`. On simulated time (the deterministic modes) the transition from frame
+//! `i − 1` to frame `i` applies step `i − obs` of the newest chunk — and the camera does not make that
+//! transition before the chunk of frame `i − 1` has arrived — so a run gives the same episodes on any
+//! machine at any speed. With zero latency both clocks pick the same step.
+
+use anyhow::Result;
+use r3dp_schemas::{ActionChunkHeader, FrameHeader};
+use r3dp_settings::Pipeline;
+
+/// When a step is due.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Due {
+    /// CLOCK_MONOTONIC now, ns.
+    WallNs(u64),
+    /// The frame the transition leads to.
+    Frame(u64),
+}
+
+/// The step of `h` that is due at `at`, if the chunk still covers it.
+pub fn due_step(h: &ActionChunkHeader, at: Due) -> Option<u32> {
+    match at {
+        Due::WallNs(now) => {
+            let half = h.dt_ns / 2;
+            (0..h.horizon).find(|&k| h.step_time_ns(k) + half >= now)
+        }
+        Due::Frame(id) => {
+            let k = id.checked_sub(h.obs_frame_id)?;
+            (k < u64::from(h.horizon)).then_some(k as u32)
+        }
+    }
+}
+
+/// The simulator source.
+pub struct SimSource {
+    env: r3dp_sim::Env,
+    /// Newest chunk: its header and `horizon × action_dim` values.
+    chunk: Option<(ActionChunkHeader, Vec<f32>)>,
+    episodes: u64,
+    solved: u64,
+    /// Transitions that applied a policy step.
+    applied: u64,
+    /// Transitions without a due step (the pose was held).
+    held: u64,
+    first_frame: bool,
+}
+
+impl SimSource {
+    /// The task's first episode (seed `camera.sim_seed`) at the pipeline's resolution and rate.
+    pub fn open(p: &Pipeline) -> Result<Self> {
+        let task = r3dp_sim::Task::parse(&p.camera.task)?;
+        let config = r3dp_sim::EnvConfig {
+            width: p.width,
+            height: p.height,
+            control_dt: (1.0 / p.rate_hz) as f32,
+            shadows: true,
+        };
+        let env = r3dp_sim::Env::new(task, p.camera.sim_seed, config)?;
+        Ok(Self {
+            env,
+            chunk: None,
+            episodes: 0,
+            solved: 0,
+            applied: 0,
+            held: 0,
+            first_frame: true,
+        })
+    }
+
+    /// Frame `id`: one control period (except before the first frame), then both views rendered.
+    pub fn frame(&mut self, id: u64, due: Due, t_capture_ns: u64, payload: &mut [u8]) -> Result<FrameHeader> {
+        self.advance(due)?;
+        let h = self.env.frame_header(id, t_capture_ns);
+        let views = self.env.render();
+        self.env.write_payload(&h, &views, payload);
+        Ok(h)
+    }
+
+    /// Keeps the chunk if it is newer than the one held; `false` if it does not fit the simulator.
+    pub fn offer(&mut self, h: &ActionChunkHeader, payload: &[u8]) -> bool {
+        if h.action_dim as usize != r3dp_sim::ACTION_DIM
+            || payload.len() < h.horizon as usize * h.action_dim as usize * 4
+        {
+            return false;
+        }
+        if self
+            .chunk
+            .as_ref()
+            .is_none_or(|(old, _)| old.obs_frame_id < h.obs_frame_id)
+        {
+            let n = h.horizon as usize * h.action_dim as usize;
+            let values = payload[..4 * n]
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect();
+            self.chunk = Some((*h, values));
+        }
+        true
+    }
+
+    /// One control period: the newest chunk's due step, or hold the current pose.
+    fn advance(&mut self, due: Due) -> Result<()> {
+        if std::mem::take(&mut self.first_frame) {
+            return Ok(());
+        }
+        let step = self.chunk.as_ref().and_then(|(h, v)| {
+            due_step(h, due).map(|k| {
+                let d = h.action_dim as usize;
+                v[k as usize * d..(k as usize + 1) * d].to_vec()
+            })
+        });
+        let action = match step {
+            Some(a) => {
+                self.applied += 1;
+                a
+            }
+            None => {
+                self.held += 1;
+                let mut a = Vec::with_capacity(r3dp_sim::ACTION_DIM);
+                for g in &self.env.world.grippers {
+                    a.extend([
+                        g.pos.x,
+                        g.pos.y,
+                        g.pos.z,
+                        g.yaw,
+                        if g.closing { 0.0 } else { 1.0 },
+                    ]);
+                }
+                a
+            }
+        };
+        self.env.step(&action)?;
+        if self.env.success() || self.env.timed_out() {
+            self.episodes += 1;
+            self.solved += u64::from(self.env.success());
+            tracing::info!(
+                task = %self.env.task,
+                seed = self.env.seed,
+                success = self.env.success(),
+                steps = self.env.steps,
+                "episode ended; resetting"
+            );
+            let next = self.env.seed + 1;
+            self.env.reset(next);
+            self.chunk = None;
+        }
+        Ok(())
+    }
+
+    /// The end-of-run line.
+    pub fn report(&self) -> String {
+        format!(
+            "; simulator {}: {} episodes ended ({} solved), {} policy steps applied, {} periods held pose without a due step",
+            self.env.task, self.episodes, self.solved, self.applied, self.held
+        )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn chunk(obs: u64) -> ActionChunkHeader {
+        ActionChunkHeader {
+            obs_frame_id: obs,
+            t_obs_ns: 1_000_000_000,
+            dt_ns: 100_000_000,
+            horizon: 8,
+            action_dim: 10,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn simulated_time_counts_frames_and_agrees_with_a_zero_latency_wall_clock() {
+        let h = chunk(5);
+        assert_eq!(due_step(&h, Due::Frame(6)), Some(1));
+        assert_eq!(due_step(&h, Due::Frame(12)), Some(7));
+        assert_eq!(due_step(&h, Due::Frame(13)), None, "past the horizon");
+        assert_eq!(due_step(&h, Due::Frame(4)), None, "before the observation");
+        // One period after capture, the wall clock picks step 1 too.
+        assert_eq!(due_step(&h, Due::WallNs(1_100_000_000)), Some(1));
+        assert_eq!(due_step(&h, Due::WallNs(1_000_000_000 + 900_000_000)), None);
+    }
+}

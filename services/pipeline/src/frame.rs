@@ -1,0 +1,156 @@
+//! Reading a camera frame out of shared memory: the checks against the loaded models, the images as
+//! a tensor, the proprioception and each view's camera.
+
+use anyhow::{Result, bail, ensure};
+use candle_core::{Device, Tensor};
+use r3dp_models::prope::Camera;
+use r3dp_schemas::{FrameHeader, PixelFormat};
+use r3dp_settings::Pipeline;
+
+/// Checks that a frame fits the loaded models: a mismatch is an input error for that frame only.
+pub fn check(p: &Pipeline, h: &FrameHeader) -> Result<()> {
+    ensure!(
+        (h.num_views, h.height, h.width, h.proprio_len)
+            == (p.views, p.height, p.width, p.proprio_dim),
+        "frame {}: {} views of {}×{} with {} proprio values; the models expect {} views of {}×{} with {}",
+        h.frame_id,
+        h.num_views,
+        h.height,
+        h.width,
+        h.proprio_len,
+        p.views,
+        p.height,
+        p.width,
+        p.proprio_dim
+    );
+    ensure!(
+        PixelFormat::from_u32(h.pixel_format).is_some(),
+        "frame {}: unknown pixel format {}",
+        h.frame_id,
+        h.pixel_format
+    );
+    Ok(())
+}
+
+/// The frame's images as `(V, 3, H, W)` f32 in [0, 1]. One copy (u8 → f32 into candle's storage) is
+/// unavoidable: candle owns its tensors.
+pub fn images(h: &FrameHeader, payload: &[u8]) -> Result<Tensor> {
+    let (v, hh, ww) = (h.num_views as usize, h.height as usize, h.width as usize);
+    ensure!(
+        payload.len() >= h.pixel_bytes(),
+        "frame {}: payload of {} bytes, its pixels need {}",
+        h.frame_id,
+        payload.len(),
+        h.pixel_bytes()
+    );
+    let px = &payload[..h.pixel_bytes()];
+    let planar: Vec<f32> = match PixelFormat::from_u32(h.pixel_format) {
+        Some(PixelFormat::Rgb8Planar) => px.iter().map(|&b| f32::from(b) / 255.0).collect(),
+        Some(PixelFormat::Rgb8) => {
+            let mut out = vec![0f32; px.len()];
+            for view in 0..v {
+                for c in 0..3 {
+                    for i in 0..hh * ww {
+                        out[(view * 3 + c) * hh * ww + i] =
+                            f32::from(px[(view * hh * ww + i) * 3 + c]) / 255.0;
+                    }
+                }
+            }
+            out
+        }
+        None => bail!(
+            "frame {}: unknown pixel format {}",
+            h.frame_id,
+            h.pixel_format
+        ),
+    };
+    Ok(Tensor::from_vec(planar, (v, 3, hh, ww), &Device::Cpu)?)
+}
+
+/// The frame's proprioception (little-endian f32 after the pixels).
+pub fn proprio(h: &FrameHeader, payload: &[u8]) -> Vec<f32> {
+    let off = h.proprio_offset();
+    payload[off..off + 4 * h.proprio_len as usize]
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect()
+}
+
+/// Each view's camera (`K`, `T_cw`) for PRoPE.
+pub fn cameras(h: &FrameHeader) -> Vec<Camera> {
+    (0..h.num_views as usize)
+        .map(|v| Camera {
+            k: h.k(v),
+            t_cw: h.t_cw(v),
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use r3dp_transport::pattern;
+
+    fn frame(format: PixelFormat) -> (FrameHeader, Vec<u8>) {
+        let mut h = pattern::frame_header(7, 2, 2, 3, 2);
+        h.pixel_format = format as u32;
+        let mut payload = vec![0u8; h.proprio_offset() + 8];
+        for (i, b) in payload[..h.pixel_bytes()].iter_mut().enumerate() {
+            *b = i as u8;
+        }
+        let off = h.proprio_offset();
+        payload[off..off + 4].copy_from_slice(&1.5f32.to_le_bytes());
+        payload[off + 4..off + 8].copy_from_slice(&(-2.0f32).to_le_bytes());
+        (h, payload)
+    }
+
+    #[test]
+    fn planar_pixels_scale_to_unit_range_in_place() {
+        let (h, payload) = frame(PixelFormat::Rgb8Planar);
+        let t = images(&h, &payload).unwrap();
+        assert_eq!(t.dims(), [2, 3, 2, 3]);
+        let v = t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        for (i, x) in v.iter().enumerate() {
+            assert_eq!(*x, i as f32 / 255.0, "element {i}");
+        }
+    }
+
+    #[test]
+    fn interleaved_pixels_are_made_planar() {
+        let (h, payload) = frame(PixelFormat::Rgb8);
+        let t = images(&h, &payload).unwrap();
+        // view 1, channel 2, pixel (1, 0): interleaved byte ((1·6) + 3)·3 + 2 = 29.
+        let x = t
+            .get(1)
+            .and_then(|t| t.get(2))
+            .and_then(|t| t.get(1))
+            .and_then(|t| t.get(0))
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert_eq!(x, 29.0 / 255.0);
+    }
+
+    #[test]
+    fn proprio_cameras_and_checks() {
+        let (h, payload) = frame(PixelFormat::Rgb8Planar);
+        assert_eq!(proprio(&h, &payload), [1.5, -2.0]);
+        let cams = cameras(&h);
+        assert_eq!(cams.len(), 2);
+        assert_eq!(cams[1].k, h.k(1));
+        let p = Pipeline {
+            views: 2,
+            height: 2,
+            width: 3,
+            proprio_dim: 2,
+            ..Pipeline::default()
+        };
+        check(&p, &h).unwrap();
+        let e = check(&Pipeline::default(), &h).unwrap_err().to_string();
+        assert!(e.contains("frame 7") && e.contains("the models expect 2 views of 126×224"), "{e}");
+        let mut odd = h;
+        odd.pixel_format = 99;
+        assert!(check(&p, &odd).unwrap_err().to_string().contains("pixel format 99"));
+        assert!(images(&h, &payload[..10]).is_err());
+    }
+}

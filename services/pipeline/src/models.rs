@@ -1,0 +1,104 @@
+//! The models each service builds: the CPU presets with seeded weights. Each model draws from its own
+//! stream, `pipeline.seed ^ <model's seed>`, so changing one model's size leaves the others' weights
+//! alone.
+
+use anyhow::Result;
+use candle_core::{DType, Device, Tensor};
+use r3dp_models::policy::{EncoderConfig, HORIZON, ObsEncoder, Policy, Variant};
+use r3dp_models::{conditional_unet1d, ddim, normalizer::MinMaxNormalizer, tfpnet, vggt};
+use r3dp_settings::{Mode, Pipeline};
+
+/// VGGT's weight stream ("VG").
+pub const VGGT_SEED: u64 = 0x5647;
+/// TFPNet's weight stream ("TF").
+pub const TFPNET_SEED: u64 = 0x5446;
+/// The observation encoder's (ResNet + MVFF) weight stream ("EN").
+pub const ENCODER_SEED: u64 = 0x454e;
+/// The policy head's weight stream ("PO").
+pub const POLICY_SEED: u64 = 0x504f;
+
+/// The CPU VGGT preset: its taps are the S3DF taps.
+pub fn vggt_config() -> vggt::Config {
+    vggt::Config::cpu_small()
+}
+
+/// S3DF/R3DF token width (2C) and taps of the CPU preset.
+pub fn feature_shape() -> (usize, Vec<u32>) {
+    let c = vggt_config();
+    (
+        2 * c.embed_dim,
+        c.dpt_taps.iter().map(|&t| t as u32).collect(),
+    )
+}
+
+/// Largest payload of a feature tensor (`taps × V × P × 2C` f32).
+pub fn feature_bytes(p: &Pipeline) -> usize {
+    let (d, taps) = feature_shape();
+    taps.len() * p.views as usize * (p.height as usize / 14) * (p.width as usize / 14) * d * 4
+}
+
+fn weights(p: &Pipeline, model_seed: u64) -> candle_nn::VarBuilder<'static> {
+    r3dp_nn::seeded_var_builder(p.seed ^ model_seed, DType::F32, &Device::Cpu)
+}
+
+/// VGGT with seeded weights.
+pub fn vggt(p: &Pipeline) -> Result<vggt::Vggt> {
+    Ok(vggt::Vggt::new(&vggt_config(), weights(p, VGGT_SEED))?)
+}
+
+/// TFPNet with seeded weights.
+pub fn tfpnet(p: &Pipeline) -> Result<tfpnet::Tfpnet> {
+    let (d, taps) = feature_shape();
+    Ok(tfpnet::Tfpnet::new(
+        &tfpnet::Config::cpu_small(d, taps),
+        weights(p, TFPNET_SEED),
+    )?)
+}
+
+/// The encoder variant a mode runs.
+pub fn variant(p: &Pipeline) -> Variant {
+    match p.mode {
+        Mode::Naive => Variant::DpVggt,
+        Mode::Realtime | Mode::Lockstep | Mode::Inline => Variant::R3dp,
+    }
+}
+
+/// The observation encoder with seeded weights.
+pub fn encoder(p: &Pipeline) -> Result<ObsEncoder> {
+    let (d, taps) = feature_shape();
+    let cfg = EncoderConfig {
+        variant: variant(p),
+        views: p.views as usize,
+        resnet_width: 16,
+        fuse_dim: 64,
+        fuse_heads: 2,
+        feature_dim: d,
+        num_taps: taps.len(),
+    };
+    Ok(ObsEncoder::new(&cfg, weights(p, ENCODER_SEED))?)
+}
+
+/// The policy head with seeded weights; actions normalised in [−1, 1] per dimension.
+pub fn policy(p: &Pipeline, embedding_dim: usize) -> Result<Policy> {
+    let ad = p.action_dim as usize;
+    let unet = conditional_unet1d::Config::cpu_small(ad, embedding_dim + p.proprio_dim as usize);
+    let norm = MinMaxNormalizer::from_limits(&vec![-1.0; ad], &vec![1.0; ad])?;
+    Ok(Policy::new(
+        &unet,
+        ddim::Config::default(),
+        norm,
+        HORIZON,
+        weights(p, POLICY_SEED),
+    )?)
+}
+
+/// The S3DF of one frame: VGGT's aggregator outputs at the `taps`, patch tokens only,
+/// `(taps, V, P, 2C)`.
+pub fn s3df(model: &vggt::Vggt, images: &Tensor, taps: &[usize]) -> Result<Tensor> {
+    let tokens = model.aggregator.forward(images, taps)?.layers;
+    let patches = tokens
+        .values()
+        .map(|t| t.narrow(1, vggt::PATCH_START_IDX, t.dim(1)? - vggt::PATCH_START_IDX))
+        .collect::<candle_core::Result<Vec<_>>>()?;
+    Ok(Tensor::stack(&patches, 0)?)
+}

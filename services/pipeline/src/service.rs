@@ -1,0 +1,61 @@
+//! How a service is started: the resolved config file and its node id.
+
+use anyhow::{Context, Result};
+use r3dp_schemas::Stage;
+use r3dp_settings::Pipeline;
+use std::path::PathBuf;
+
+/// The arguments every service takes: which config, which node. Everything else a service needs is
+/// in the config's `[pipeline]` table; service-specific options (`--frames`, `--schedule`) are the
+/// node's own `args`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ServiceArgs {
+    /// The pipeline config (the supervisor passes the resolved one it wrote; any config with a
+    /// `[pipeline]` table works).
+    #[arg(long)]
+    pub config: PathBuf,
+    /// Node id: names the output folder `<out>/<node>/` (default: the service's name).
+    #[arg(long)]
+    pub node: Option<String>,
+    /// Fault injection (supervisor tests): exit with status 3 after producing this many outputs.
+    #[arg(long, hide = true)]
+    pub fault_crash_after: Option<u64>,
+    /// Fault injection (supervisor tests): stop working and heartbeating after this many outputs.
+    #[arg(long, hide = true)]
+    pub fault_hang_after: Option<u64>,
+}
+
+/// A service's loaded and checked settings.
+#[derive(Debug, Clone)]
+pub struct Service {
+    pub stage: Stage,
+    pub settings: Pipeline,
+    /// The node's output folder.
+    pub out: PathBuf,
+    pub fault_crash_after: Option<u64>,
+    pub fault_hang_after: Option<u64>,
+}
+
+impl ServiceArgs {
+    /// Loads and checks the config for `stage`.
+    pub fn load(&self, stage: Stage) -> Result<Service> {
+        let settings = Pipeline::load(&self.config)
+            .map_err(anyhow::Error::msg)
+            .with_context(|| format!("{}: loading its config", stage.service_name()))?;
+        let node = self
+            .node
+            .clone()
+            .unwrap_or_else(|| stage.service_name().to_owned());
+        anyhow::ensure!(
+            !node.is_empty() && !node.contains('/'),
+            "--node {node:?}: expected a non-empty id without `/`"
+        );
+        Ok(Service {
+            stage,
+            out: settings.node_out(&node),
+            settings,
+            fault_crash_after: self.fault_crash_after,
+            fault_hang_after: self.fault_hang_after,
+        })
+    }
+}

@@ -1,0 +1,93 @@
+//! Tensors on the wire: candle tensors into and out of loaned shared-memory samples, and the send
+//! outcome a stage loop acts on.
+
+use anyhow::Result;
+use candle_core::{Device, Tensor};
+use r3dp_schemas::{Stage, TensorHeader};
+use r3dp_transport::{Publisher, Received, SendReport};
+
+/// Sends `t` (f32) with `header` (its kind, frame ids and stage times set by the caller).
+pub fn send_tensor(
+    publisher: &mut Publisher<TensorHeader>,
+    mut header: TensorHeader,
+    t: &Tensor,
+) -> Result<()> {
+    header.dtype = r3dp_schemas::DType::F32 as u32;
+    header.set_shape(t.dims());
+    let data = t.flatten_all()?.to_vec1::<f32>()?;
+    let mut loan = publisher.loan(data.len() * 4)?;
+    // One copy from candle's storage into shared memory; the consumer reads it in place.
+    loan.payload_f32_mut()?.copy_from_slice(&data);
+    *loan.header_mut() = header;
+    sent(loan.send())
+}
+
+/// A send's outcome for a stage loop: a lossless send abandoned because shutdown was requested is
+/// not an error — the loop sees the request next and exits through its normal path, so it still
+/// writes its histograms and exits 0.
+pub fn sent(r: r3dp_transport::Result<SendReport>) -> Result<()> {
+    match r {
+        Ok(_) => Ok(()),
+        Err(r3dp_transport::Error::Interrupted { service }) => {
+            tracing::debug!(%service, "send abandoned at shutdown");
+            Ok(())
+        }
+        Err(e) => Err(e.into()),
+    }
+}
+
+/// A received tensor as a candle tensor (one copy out of shared memory into candle's storage).
+pub fn read_tensor(r: &Received<TensorHeader>) -> Result<Tensor> {
+    let dims: Vec<usize> = r.header().dims().iter().map(|&d| d as usize).collect();
+    Ok(Tensor::from_slice(r.payload_f32()?, dims, &Device::Cpu)?)
+}
+
+/// Marks stage `s` done at `now` in a tensor header.
+pub fn stamp(h: &mut TensorHeader, s: Stage, now: u64) {
+    h.stage_done_ns[s as usize] = now;
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use r3dp_schemas::{Delivery, Namespace, Stream, TensorKind};
+    use r3dp_transport::{PortOptions, ReadMode, Transport};
+
+    #[test]
+    fn a_tensor_sent_is_read_back_with_its_shape_values_and_header() {
+        let ns = Namespace::unique("wire-unit");
+        let tp = Transport::new(&ns, "wire-test").unwrap();
+        let lossless = PortOptions::new(4 * 2 * 3 * 5 * 4).delivery(Delivery::Lossless { depth: 4 });
+        let mut publisher = tp.publisher::<TensorHeader>(Stream::R3df, lossless).unwrap();
+        let mut subscriber = tp
+            .subscriber::<TensorHeader>(
+                Stream::R3df,
+                ReadMode::Queue,
+                PortOptions::default().delivery(Delivery::Lossless { depth: 4 }),
+            )
+            .unwrap();
+        publisher.update_connections().unwrap();
+        let values: Vec<f32> = (0..120).map(|i| i as f32 * 0.25 - 7.0).collect();
+        let t = Tensor::from_vec(values.clone(), (4, 2, 3, 5), &Device::Cpu).unwrap();
+        let mut h = TensorHeader {
+            kind: TensorKind::R3df as u32,
+            source_frame_id: 11,
+            keyframe_id: 8,
+            ..Default::default()
+        };
+        stamp(&mut h, Stage::FastEncoder, 42);
+        send_tensor(&mut publisher, h, &t).unwrap();
+        let got = subscriber
+            .wait_next(std::time::Duration::from_secs(5))
+            .unwrap()
+            .expect("the tensor arrives");
+        assert_eq!(
+            (got.header().source_frame_id, got.header().keyframe_id),
+            (11, 8)
+        );
+        assert_eq!(got.header().stage_done_ns[Stage::FastEncoder as usize], 42);
+        let back = read_tensor(&got).unwrap();
+        assert_eq!(back.dims(), [4, 2, 3, 5]);
+        assert_eq!(back.flatten_all().unwrap().to_vec1::<f32>().unwrap(), values);
+    }
+}
