@@ -4,9 +4,10 @@
 //! loop (episodes reset on success or at their step limit, so the run can last any time).
 
 use anyhow::{Context, Result, ensure};
-use r3dp_supervisor::config::{Mode, Resolver};
+use r3dp_supervisor::config::{Config, Mode, Overrides};
 use r3dp_supervisor::{Outcome, Supervisor};
 use r3dp_telemetry::write_atomic;
+use r3dp_telemetry::{Heartbeat, Memory};
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::os::unix::fs::MetadataExt as _;
@@ -33,29 +34,22 @@ pub struct Args {
 }
 
 /// Each service's last heartbeat, read from `<run>/<node>/health/*.json`.
-fn heartbeats(run: &Path) -> BTreeMap<String, serde_json::Value> {
+fn heartbeats(run: &Path) -> BTreeMap<String, Heartbeat> {
     let mut out = BTreeMap::new();
     let Ok(nodes) = std::fs::read_dir(run) else {
         return out;
     };
     for node in nodes.flatten() {
-        let Ok(files) = std::fs::read_dir(node.path().join("health")) else {
-            continue;
-        };
-        for f in files.flatten() {
-            if let Some(v) = std::fs::read_to_string(f.path())
-                .ok()
-                .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
-            {
-                out.insert(node.file_name().to_string_lossy().into_owned(), v);
-            }
+        if let Some(b) = Heartbeat::read_dir(&node.path().join("health")) {
+            out.insert(node.file_name().to_string_lossy().into_owned(), b);
         }
     }
     out
 }
 
-fn kib(v: &serde_json::Value, k: &str) -> Option<u64> {
-    v.get(k).and_then(serde_json::Value::as_u64)
+/// A field of the heartbeat's current memory sample.
+fn kib(b: &Heartbeat, f: fn(&Memory) -> u64) -> Option<u64> {
+    b.memory.as_ref().map(f)
 }
 
 fn mib(k: Option<u64>) -> String {
@@ -68,19 +62,17 @@ pub fn run(a: Args) -> Result<()> {
         a.seconds > 0.0 && a.every > 0.0,
         "--seconds and --every must be positive"
     );
-    let cwd = std::env::current_dir()?;
-    let mut c = r3dp_supervisor::config::parse(
-        "<embedded configs/default.toml>",
-        r3dp_supervisor::DEFAULT_CONFIG,
-        &Resolver::standard(&cwd),
-    )?;
-    c.set_mode(Mode::Realtime);
     let run_dir = a.out.join("memory-run");
-    let p = &mut c.pipeline;
-    p.namespace = r3dp_schemas::Namespace::unique("memory").to_string();
-    p.tau = a.tau;
-    p.duration = Some(Duration::from_secs_f64(a.seconds));
-    p.out = run_dir.clone();
+    let mut c = Config::embedded_default()?;
+    c.apply(&Overrides {
+        mode: Some(Mode::Realtime),
+        namespace: Some(r3dp_schemas::Namespace::unique("memory").to_string()),
+        tau: Some(a.tau),
+        duration: Some(a.seconds),
+        out: Some(run_dir.clone()),
+        ..Overrides::default()
+    })?;
+    let p = &c.pipeline;
     let ns = r3dp_schemas::Namespace::new(&p.namespace)?;
     eprintln!(
         "memory: {} services, realtime τ = {}, sim camera at {} Hz, {} s …",
@@ -102,10 +94,10 @@ pub fn run(a: Args) -> Result<()> {
                     series,
                     "{:.0},{id},{},{},{},{}",
                     t.as_secs_f64(),
-                    kib(&b, "rss_kib").unwrap_or(0),
-                    kib(&b, "anon_kib").unwrap_or(0),
-                    kib(&b, "shmem_kib").unwrap_or(0),
-                    kib(&b, "shm_mapped_kib").unwrap_or(0),
+                    kib(&b, |m| m.rss_kib).unwrap_or(0),
+                    kib(&b, |m| m.anon_kib).unwrap_or(0),
+                    kib(&b, |m| m.shmem_kib).unwrap_or(0),
+                    kib(&b, |m| m.shm_mapped_kib).unwrap_or(0),
                 );
             }
             // The namespace's segments in /dev/shm: reserved (file sizes) and allocated (pages).
@@ -148,7 +140,7 @@ pub fn run(a: Args) -> Result<()> {
             all_flat = false;
             continue;
         };
-        let (warm, end) = (kib(b, "warm_rss_kib"), kib(b, "rss_kib"));
+        let (warm, end) = (b.memory_warm.map(|m| m.rss_kib), kib(b, |m| m.rss_kib));
         let growth = match (warm, end) {
             (Some(w), Some(e)) => Some(e as i64 - w as i64),
             _ => None,
@@ -160,15 +152,15 @@ pub fn run(a: Args) -> Result<()> {
             "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
             n.id,
             n.restarts,
-            kib(b, "produced").map_or("-".into(), |v| v.to_string()),
-            mib(kib(b, "start_rss_kib")),
+            b.produced,
+            mib(b.memory_start.map(|m| m.rss_kib)),
             mib(warm),
             mib(end),
             growth.map_or("-".into(), |g| format!("{:+.1}", g as f64 / 1024.0)),
-            mib(kib(b, "peak_rss_kib")),
-            mib(kib(b, "anon_kib")),
-            mib(kib(b, "shm_mapped_kib")),
-            mib(kib(b, "shm_resident_kib")),
+            mib(kib(b, |m| m.peak_rss_kib)),
+            mib(kib(b, |m| m.anon_kib)),
+            mib(kib(b, |m| m.shm_mapped_kib)),
+            mib(kib(b, |m| m.shm_resident_kib)),
             match flat {
                 Some(true) => "yes",
                 Some(false) => "**no**",

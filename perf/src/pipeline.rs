@@ -15,13 +15,14 @@
 
 use crate::plot::{self, Curve, Panel};
 use anyhow::{Context, Result, ensure};
+use r3dp_schemas::Stage;
 use r3dp_sim::{EnvConfig, Task, episode};
-use r3dp_supervisor::config::{Camera, Mode, Resolver, Source, StageKind};
+use r3dp_supervisor::config::{Camera, Config, Mode, Overrides, Source};
 use r3dp_supervisor::{Outcome, Supervisor};
+use r3dp_telemetry::Heartbeat;
 use r3dp_telemetry::{Histograms, Summary, write_atomic};
 use std::fmt::Write as _;
 use std::path::PathBuf;
-use std::time::Duration;
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -74,7 +75,7 @@ struct Run {
     inline: bool,
     hist: Histograms,
     /// Heartbeat counters by node id.
-    beats: Vec<(String, serde_json::Value)>,
+    beats: Vec<(String, Heartbeat)>,
 }
 
 impl Run {
@@ -103,12 +104,8 @@ impl Run {
         self.hist.summaries().into_iter().find(|s| s.stage == stage)
     }
 
-    fn beat(&self, node: &str, key: &str) -> Option<u64> {
-        self.beats
-            .iter()
-            .find(|(id, _)| id == node)
-            .and_then(|(_, b)| b.get(key))
-            .and_then(serde_json::Value::as_u64)
+    fn beat(&self, node: &str) -> Option<&Heartbeat> {
+        self.beats.iter().find(|(id, _)| id == node).map(|(_, b)| b)
     }
 }
 
@@ -176,19 +173,28 @@ pub fn run(a: Args) -> Result<()> {
             plan.push((System::R3dp(t), true, Mode::Inline, t));
         }
     }
-    let cwd = std::env::current_dir()?;
     let mut runs: Vec<Run> = Vec::new();
     for (i, &(system, inline, mode, tau)) in plan.iter().enumerate() {
-        let mut c = r3dp_supervisor::config::parse(
-            "<embedded configs/default.toml>",
-            r3dp_supervisor::DEFAULT_CONFIG,
-            &Resolver::standard(&cwd),
-        )?;
-        c.set_mode(mode);
+        let mut c = Config::embedded_default()?;
+        c.apply(&Overrides {
+            mode: Some(mode),
+            namespace: Some(r3dp_schemas::Namespace::unique(&format!("perf{i}")).to_string()),
+            tau: Some(tau),
+            duration: Some(a.seconds),
+            out: Some(a.out.join("pipeline-runs").join(format!("run{i}"))),
+            camera: Some(Camera {
+                source: Source::Replay,
+                task: "pick-place".into(),
+                sim_seed: 0,
+                replay: Some(recording.clone()),
+                speed: 1.0,
+            }),
+            ..Overrides::default()
+        })?;
         let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
         if !a.no_pin && cores >= 2 {
             for n in &mut c.nodes {
-                let core = if n.stage == StageKind::SlowEncoder {
+                let core = if n.stage == Some(Stage::SlowEncoder) {
                     cores - 1
                 } else {
                     0
@@ -196,18 +202,6 @@ pub fn run(a: Args) -> Result<()> {
                 n.cpu_affinity = Some(vec![core]);
             }
         }
-        let p = &mut c.pipeline;
-        p.namespace = r3dp_schemas::Namespace::unique(&format!("perf{i}")).to_string();
-        p.tau = tau;
-        p.duration = Some(Duration::from_secs_f64(a.seconds));
-        p.out = a.out.join("pipeline-runs").join(format!("run{i}"));
-        p.camera = Camera {
-            source: Source::Replay,
-            task: "pick-place".into(),
-            sim_seed: 0,
-            replay: Some(recording.clone()),
-            speed: 1.0,
-        };
         let placement = if inline { "in line" } else { "own process" };
         eprintln!(
             "[{}/{}] {} ({placement}): {} s …",
@@ -372,9 +366,9 @@ fn render(runs: &[Run], a: &Args, transport_md: Option<&str>) -> String {
             ms(c.p50_ns as f64),
             ms(c.p99_ns as f64),
             ms(c.mean_ns),
-            n(r.beat("policy", "produced")),
-            n(r.beat("fuser", "deadline_misses")),
-            n(r.beat("policy", "deadline_misses")),
+            n(r.beat("policy").map(|b| b.produced)),
+            n(r.beat("fuser").map(|b| b.deadline_misses)),
+            n(r.beat("policy").map(|b| b.deadline_misses)),
         );
     }
     let obs = |system: System, inline: bool| {

@@ -6,8 +6,8 @@ use std::process::{Child, ChildStdout, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
 /// The folder with the workspace's binaries (`target/release/`, beside the test's `deps/`), checked
-/// to hold `r3dp` and the five services: run the tests with `cargo test --release --workspace`, which
-/// builds every binary first.
+/// to hold `r3dp` (which runs every service as a subcommand): run the tests with
+/// `cargo test --release --workspace`, which builds every binary first.
 pub fn bin_dir() -> PathBuf {
     let exe = std::env::current_exe().expect("test executable path");
     let dir = exe
@@ -15,20 +15,11 @@ pub fn bin_dir() -> PathBuf {
         .and_then(|d| d.parent())
         .expect("target/<profile>/deps/<test>")
         .to_owned();
-    for b in [
-        "r3dp",
-        "camera",
-        "slow-encoder",
-        "fast-encoder",
-        "fuser",
-        "policy",
-    ] {
-        assert!(
-            dir.join(b).is_file(),
-            "{} missing: run `cargo test --release --workspace` (builds every binary)",
-            dir.join(b).display()
-        );
-    }
+    assert!(
+        dir.join("r3dp").is_file(),
+        "{} missing: run `cargo test --release --workspace` (builds every binary)",
+        dir.join("r3dp").display()
+    );
     dir
 }
 
@@ -124,11 +115,7 @@ impl ChildGuard {
 impl Drop for ChildGuard {
     fn drop(&mut self) {
         if let Ok(None) = self.child.try_wait() {
-            // SAFETY: kill(2) on our own, not yet reaped, child.
-            unsafe { libc::kill(self.child.id() as i32, libc::SIGTERM) };
-            if self.wait_timeout(Duration::from_secs(2)).is_none() {
-                self.kill();
-            }
+            r3dp_transport::shutdown::terminate(&mut self.child, Duration::from_secs(2));
         }
     }
 }

@@ -191,16 +191,9 @@ fn sigterm_stops_every_child_within_two_seconds_and_leaves_nothing_behind() {
     let pids: Vec<i32> = ["camera", "slow-encoder", "fast-encoder", "fuser", "policy"]
         .iter()
         .map(|id| {
-            let health = out.join(id).join("health");
-            let f = std::fs::read_dir(&health)
-                .unwrap()
-                .next()
-                .unwrap()
-                .unwrap()
-                .path();
-            let v: serde_json::Value =
-                serde_json::from_str(&std::fs::read_to_string(f).unwrap()).unwrap();
-            v["pid"].as_i64().unwrap() as i32
+            r3dp_telemetry::Heartbeat::read_dir(&out.join(id).join("health"))
+                .unwrap_or_else(|| panic!("{id} wrote no heartbeat"))
+                .pid as i32
         })
         .collect();
     let t0 = Instant::now();

@@ -147,10 +147,18 @@ mod tests {
         };
         check(&p, &h).unwrap();
         let e = check(&Pipeline::default(), &h).unwrap_err().to_string();
-        assert!(e.contains("frame 7") && e.contains("the models expect 2 views of 126×224"), "{e}");
+        assert!(
+            e.contains("frame 7") && e.contains("the models expect 2 views of 126×224"),
+            "{e}"
+        );
         let mut odd = h;
         odd.pixel_format = 99;
-        assert!(check(&p, &odd).unwrap_err().to_string().contains("pixel format 99"));
+        assert!(
+            check(&p, &odd)
+                .unwrap_err()
+                .to_string()
+                .contains("pixel format 99")
+        );
         assert!(images(&h, &payload[..10]).is_err());
     }
 }

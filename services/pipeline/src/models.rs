@@ -55,10 +55,12 @@ pub fn tfpnet(p: &Pipeline) -> Result<tfpnet::Tfpnet> {
     )?)
 }
 
-/// The encoder variant a mode runs.
+/// The encoder variant a mode runs. Naive mode is DP+VGGT+MVFF — VGGT on every frame into the same
+/// MVFF-with-PRoPE fusion R3DP uses — so the naive baseline differs from R3DP only by where its 3-D
+/// tokens come from, in its own process and in line (`inline` at τ = 1) alike.
 pub fn variant(p: &Pipeline) -> Variant {
     match p.mode {
-        Mode::Naive => Variant::DpVggt,
+        Mode::Naive => Variant::DpVggtMvff,
         Mode::Realtime | Mode::Lockstep | Mode::Inline => Variant::R3dp,
     }
 }

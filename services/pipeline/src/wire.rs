@@ -57,8 +57,11 @@ mod tests {
     fn a_tensor_sent_is_read_back_with_its_shape_values_and_header() {
         let ns = Namespace::unique("wire-unit");
         let tp = Transport::new(&ns, "wire-test").unwrap();
-        let lossless = PortOptions::new(4 * 2 * 3 * 5 * 4).delivery(Delivery::Lossless { depth: 4 });
-        let mut publisher = tp.publisher::<TensorHeader>(Stream::R3df, lossless).unwrap();
+        let lossless =
+            PortOptions::new(4 * 2 * 3 * 5 * 4).delivery(Delivery::Lossless { depth: 4 });
+        let mut publisher = tp
+            .publisher::<TensorHeader>(Stream::R3df, lossless)
+            .unwrap();
         let mut subscriber = tp
             .subscriber::<TensorHeader>(
                 Stream::R3df,
@@ -88,6 +91,9 @@ mod tests {
         assert_eq!(got.header().stage_done_ns[Stage::FastEncoder as usize], 42);
         let back = read_tensor(&got).unwrap();
         assert_eq!(back.dims(), [4, 2, 3, 5]);
-        assert_eq!(back.flatten_all().unwrap().to_vec1::<f32>().unwrap(), values);
+        assert_eq!(
+            back.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            values
+        );
     }
 }

@@ -53,17 +53,7 @@ struct Camera(Child);
 impl Drop for Camera {
     fn drop(&mut self) {
         if let Ok(None) = self.0.try_wait() {
-            // SAFETY: kill(2) on our own, not yet reaped, child.
-            unsafe { libc::kill(self.0.id() as i32, libc::SIGTERM) };
-            let deadline = Instant::now() + Duration::from_secs(2);
-            while Instant::now() < deadline {
-                if let Ok(Some(_)) = self.0.try_wait() {
-                    return;
-                }
-                std::thread::sleep(Duration::from_millis(10));
-            }
-            let _ = self.0.kill();
-            let _ = self.0.wait();
+            r3dp_transport::shutdown::terminate(&mut self.0, Duration::from_secs(2));
         }
     }
 }

@@ -72,8 +72,10 @@ pub fn up(a: UpArgs) -> Result<i32> {
             Source::Replay => "replay".into(),
             Source::Synthetic => "synthetic".into(),
         },
-        p.run_time()
-            .map_or("until Ctrl-C".into(), |d| format!("{:.0} s", d.as_secs_f64())),
+        p.run_time().map_or("until Ctrl-C".into(), |d| format!(
+            "{:.0} s",
+            d.as_secs_f64()
+        )),
         p.out.display()
     );
     let run = match &a.record {

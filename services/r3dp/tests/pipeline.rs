@@ -8,44 +8,80 @@ use std::collections::BTreeMap;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-const CAMERA: &str = env!("CARGO_BIN_EXE_camera");
-
-const SLOW: &str = env!("CARGO_BIN_EXE_slow-encoder");
-const FAST: &str = env!("CARGO_BIN_EXE_fast-encoder");
-const FUSER: &str = env!("CARGO_BIN_EXE_fuser");
-const POLICY: &str = env!("CARGO_BIN_EXE_policy");
+const R3DP: &str = env!("CARGO_BIN_EXE_r3dp");
 
 struct Pipeline {
     services: Vec<(&'static str, ChildGuard)>,
     camera: Option<ChildGuard>,
 }
 
+/// The settings a test pipeline runs with: the synthetic camera at 20 Hz unless `extra` says
+/// otherwise. Camera-source flags in `extra` (`--source`, `--task`, `--replay`, `--speed`) become
+/// `[pipeline.camera]` keys; the rest are the service's own options.
+fn settings(
+    ns: &Namespace,
+    mode: &str,
+    tau: u64,
+    out: &std::path::Path,
+    extra: &[&str],
+) -> (r3dp_settings::Pipeline, Vec<String>) {
+    let mut p = r3dp_settings::Pipeline {
+        namespace: ns.to_string(),
+        mode: <r3dp_settings::Mode as clap::ValueEnum>::from_str(mode, false).unwrap(),
+        tau,
+        rate_hz: 20.0,
+        out: out.to_owned(),
+        ..Default::default()
+    };
+    p.camera.source = r3dp_settings::Source::Synthetic;
+    let mut rest = Vec::new();
+    let mut it = extra.iter();
+    while let Some(&a) = it.next() {
+        let mut value = || it.next().map(|v| v.to_string()).unwrap_or_default();
+        match a {
+            "--source" => {
+                p.camera.source =
+                    <r3dp_settings::Source as clap::ValueEnum>::from_str(&value(), false).unwrap()
+            }
+            "--task" => p.camera.task = value(),
+            "--replay" => p.camera.replay = Some(value().into()),
+            "--speed" => p.camera.speed = value().parse().unwrap(),
+            other => rest.push(other.to_owned()),
+        }
+    }
+    (p, rest)
+}
+
+/// `r3dp <service> --config <written config> <service options>`, one thread per process.
 fn command(
-    bin: &str,
+    service: &str,
     ns: &Namespace,
     mode: &str,
     tau: u64,
     out: &std::path::Path,
     extra: &[&str],
 ) -> Command {
-    let mut c = Command::new(bin);
-    c.args([
-        "--namespace",
-        ns.as_str(),
-        "--mode",
-        mode,
-        "--tau",
-        &tau.to_string(),
-        "--rate-hz",
-        "20",
-    ])
-    .arg("--out")
-    .arg(out)
-    .args(extra)
-    // Five processes share two cores: one thread each.
-    .env("RAYON_NUM_THREADS", "1")
-    .env("CANDLE_NUM_THREADS", "1");
+    static N: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+    let (p, rest) = settings(ns, mode, tau, out, extra);
+    std::fs::create_dir_all(out).unwrap();
+    let n = N.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let file = out.join(format!("{service}-{n}.toml"));
+    std::fs::write(&file, p.to_toml()).unwrap();
+    let mut c = Command::new(R3DP);
+    c.arg(service)
+        .arg("--config")
+        .arg(&file)
+        .args(rest)
+        // Five processes share two cores: one thread each.
+        .env("RAYON_NUM_THREADS", "1")
+        .env("CANDLE_NUM_THREADS", "1");
     c
+}
+
+/// A service's histogram file: `<out>/<node>/<metric name>.json`.
+fn histograms(out: &std::path::Path, stage: r3dp_schemas::Stage) -> std::path::PathBuf {
+    out.join(stage.service_name())
+        .join(format!("{}.json", stage.metric_name()))
 }
 
 impl Pipeline {
@@ -63,12 +99,7 @@ impl Pipeline {
         slow_extra: &[&str],
     ) -> Self {
         let mut services = Vec::new();
-        for (name, bin) in [
-            ("slow-encoder", SLOW),
-            ("fast-encoder", FAST),
-            ("fuser", FUSER),
-            ("policy", POLICY),
-        ] {
+        for name in ["slow-encoder", "fast-encoder", "fuser", "policy"] {
             let extra = if name == "slow-encoder" {
                 slow_extra
             } else {
@@ -76,7 +107,7 @@ impl Pipeline {
             };
             services.push((
                 name,
-                ChildGuard::spawn(command(bin, ns, mode, tau, out, extra)),
+                ChildGuard::spawn(command(name, ns, mode, tau, out, extra)),
             ));
         }
         for (_, s) in &mut services {
@@ -107,7 +138,7 @@ impl Pipeline {
         out: &std::path::Path,
         args: &[&str],
     ) {
-        let mut cam = ChildGuard::spawn(command(CAMERA, ns, mode, tau, out, args));
+        let mut cam = ChildGuard::spawn(command("camera", ns, mode, tau, out, args));
         cam.wait_for_line("ready", Duration::from_secs(120));
         self.camera = Some(cam);
     }
@@ -141,6 +172,8 @@ struct Seen {
     r3df_at: Vec<Instant>,
     fused: BTreeMap<u64, usize>,
     actions: BTreeMap<u64, Vec<Vec<u8>>>,
+    /// Values of the R3DFs of key frames (their own S3DF, unless TFPNet ran).
+    key_r3df: BTreeMap<u64, Vec<f32>>,
 }
 
 struct Taps {
@@ -179,10 +212,15 @@ impl Taps {
 
     fn drain(&mut self, seen: &mut Seen) {
         while let Some(s) = self.r3df.try_next().unwrap() {
+            let h = s.header();
             seen.r3df_key
-                .entry(s.header().source_frame_id)
+                .entry(h.source_frame_id)
                 .or_default()
-                .push(s.header().keyframe_id);
+                .push(h.keyframe_id);
+            if h.source_frame_id == h.keyframe_id {
+                seen.key_r3df
+                    .insert(h.source_frame_id, s.payload_f32().unwrap().to_vec());
+            }
             seen.r3df_at.push(Instant::now());
         }
         while let Some(s) = self.fused.try_next().unwrap() {
@@ -225,10 +263,10 @@ fn run_lockstep(tag: &str, frames: u64, tau: u64) -> Seen {
     p.start_camera(&ns, "lockstep", tau, &out, frames);
     let seen = taps.collect(frames, Duration::from_secs(240));
     p.stop();
-    for stage in ["camera", "slow_encoder", "fast_encoder", "fuser", "policy"] {
+    for stage in r3dp_schemas::Stage::ALL {
         assert!(
-            out.join(format!("{stage}.json")).exists(),
-            "{stage} wrote no latency histograms"
+            histograms(&out, stage).exists(),
+            "{stage:?} wrote no latency histograms"
         );
     }
     let _ = std::fs::remove_dir_all(out);
@@ -279,15 +317,11 @@ fn two_lockstep_runs_give_bit_identical_action_chunks() {
     assert_eq!(a.actions, b.actions);
 }
 
-/// The simulator camera closes the loop: it executes the policy's chunks (random weights, so the arms
-/// wander) and every frame still yields one chunk.
-#[test]
-fn the_simulator_camera_closes_the_loop_through_the_pipeline() {
-    let _one = one_pipeline();
-    let ns = Namespace::unique("simloop");
+/// A lockstep run with the simulator camera: the chunks seen and the camera's last line.
+fn run_sim_loop(tag: &str, frames: u64, tau: u64, slow_extra: &[&str]) -> (Seen, String) {
+    let ns = Namespace::unique(tag);
     let out = std::env::temp_dir().join(format!("r3dp-pipeline-{ns}"));
-    let (frames, tau) = (40, 4);
-    let mut p = Pipeline::start(&ns, "lockstep", tau, &out);
+    let mut p = Pipeline::start_with(&ns, "lockstep", tau, &out, slow_extra);
     let tp = Transport::new(&ns, "test-taps").unwrap();
     let mut taps = Taps::open(&tp);
     p.start_camera_with(
@@ -304,23 +338,67 @@ fn the_simulator_camera_closes_the_loop_through_the_pipeline() {
             "stack-blocks",
         ],
     );
-    let seen = taps.collect(frames, Duration::from_secs(240));
-    let stdout = p.stop();
-    assert_eq!(seen.actions.len() as u64, frames, "one chunk per frame");
-    let cam = &stdout["camera"];
-    let held: u64 = cam
-        .split("episodes ended")
-        .nth(1)
-        .and_then(|r| r.split(", ").nth(1))
-        .and_then(|r| r.split_whitespace().next())
-        .and_then(|n| n.parse().ok())
-        .unwrap_or_else(|| panic!("no simulator report in: {cam}"));
-    assert!(cam.contains("simulator stack-blocks"), "{cam}");
-    assert!(
-        held < frames - 1,
-        "the simulator executed policy steps: {cam}"
-    );
+    let seen = taps.collect(frames, Duration::from_secs(300));
+    let mut stdout = p.stop();
     let _ = std::fs::remove_dir_all(out);
+    let cam = stdout.remove("camera").unwrap();
+    let line = cam
+        .lines()
+        .find(|l| l.starts_with("sent "))
+        .unwrap_or_else(|| panic!("no camera report in: {cam}"))
+        .to_owned();
+    (seen, line)
+}
+
+/// The number just before `label` in `line`.
+fn count_before(line: &str, label: &str) -> u64 {
+    let head = line
+        .split(label)
+        .next()
+        .filter(|h| h.len() < line.len())
+        .unwrap_or_else(|| panic!("no {label:?} in: {line}"));
+    head.split_whitespace()
+        .last()
+        .and_then(|n| n.trim_start_matches(['(', ',']).parse().ok())
+        .unwrap_or_else(|| panic!("no count before {label:?} in: {line}"))
+}
+
+/// The simulator camera closes the loop on simulated time: every transition applies the chunk of
+/// the frame before it (random weights, so the arms wander), none holds pose, and every frame yields
+/// one chunk — however slow the pipeline is.
+#[test]
+fn the_simulator_camera_closes_the_loop_through_the_pipeline() {
+    let _one = one_pipeline();
+    let (frames, tau) = (40, 4);
+    let (seen, cam) = run_sim_loop("simloop", frames, tau, &[]);
+    assert_eq!(seen.actions.len() as u64, frames, "one chunk per frame");
+    assert!(cam.contains("simulator stack-blocks"), "{cam}");
+    assert_eq!(
+        count_before(&cam, "policy steps applied"),
+        frames - 1,
+        "{cam}"
+    );
+    assert_eq!(count_before(&cam, "periods held pose"), 0, "{cam}");
+    assert_eq!(count_before(&cam, "chunks"), frames, "{cam}");
+}
+
+/// Simulated time makes a lockstep closed loop independent of speed: the same run with the slow
+/// encoder 300 ms slower per encode renders bit-identical frames and gets bit-identical chunks.
+#[test]
+fn a_lockstep_simulator_run_is_bit_identical_when_a_service_is_slower() {
+    let _one = one_pipeline();
+    let (frames, tau) = (12, 2);
+    let (a, cam_a) = run_sim_loop("simdet-a", frames, tau, &[]);
+    let (b, cam_b) = run_sim_loop("simdet-b", frames, tau, &["--extra-delay-ms", "300"]);
+    assert_eq!(a.actions.len() as u64, frames);
+    assert_eq!(a.actions, b.actions, "action chunks");
+    let digest = |l: &str| l.split("digest ").nth(1).map(|d| d[..16].to_owned());
+    assert!(digest(&cam_a).is_some(), "{cam_a}");
+    assert_eq!(
+        digest(&cam_a),
+        digest(&cam_b),
+        "rendered frames:\n{cam_a}\n{cam_b}"
+    );
 }
 
 /// Replay publishes the recorded frames bit for bit (pixels, K, T_cw, proprio), ids consecutive.
@@ -407,9 +485,7 @@ fn bad_camera_sources_are_clear_errors() {
     std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
     let camera_err = |args: &[&str]| {
         let ns = Namespace::unique("badsrc");
-        let out = Command::new(CAMERA)
-            .args(["--namespace", ns.as_str()])
-            .args(args)
+        let out = command("camera", &ns, "realtime", 8, &dir.join("out"), args)
             .output()
             .unwrap();
         assert!(!out.status.success(), "{args:?} must fail");
@@ -422,13 +498,13 @@ fn bad_camera_sources_are_clear_errors() {
     );
     let e = camera_err(&["--source", "replay", "--replay", paper.to_str().unwrap()]);
     assert!(
-        e.contains("paper.mcap") && e.contains("308×168") && e.contains("--width 224"),
+        e.contains("paper.mcap") && e.contains("308×168") && e.contains("pipeline.camera.replay"),
         "{e}"
     );
     let e = camera_err(&["--source", "replay", "--replay", cut.to_str().unwrap()]);
     assert!(e.contains("cut.mcap") && e.contains("byte offset"), "{e}");
     let e = camera_err(&["--source", "replay"]);
-    assert!(e.contains("--replay"), "{e}");
+    assert!(e.contains("pipeline.camera.replay"), "{e}");
     let _ = std::fs::remove_dir_all(dir);
 }
 
@@ -539,7 +615,7 @@ fn fast_path_survives_the_slow_encoder_dying_and_rebases_after_its_restart() {
         late.iter().all(|&k| k == stuck),
         "new key frames without a slow encoder: {late:?}"
     );
-    let mut restarted = ChildGuard::spawn(command(SLOW, &ns, "realtime", tau, &out, &[]));
+    let mut restarted = ChildGuard::spawn(command("slow-encoder", &ns, "realtime", tau, &out, &[]));
     restarted.wait_for_line("ready", Duration::from_secs(120));
     let after = taps.collect_until(Duration::from_secs(60), |s| {
         s.r3df_key
@@ -576,6 +652,51 @@ fn naive_mode_runs_vggt_on_every_frame_through_the_same_services() {
     for (id, keys) in &seen.r3df_key {
         assert_eq!(keys, &vec![*id], "frame {id}");
     }
+    // The R3DF is VGGT's S3DF of that very frame, unchanged.
+    for id in [0, 5] {
+        assert_close(&seen.key_r3df[&id], &expected_s3df(&ns, "naive", 8, id), id);
+    }
+}
+
+/// The number just after `label` in `text`.
+fn count_after(text: &str, label: &str) -> u64 {
+    text.split(label)
+        .nth(1)
+        .and_then(|r| r.split_whitespace().next())
+        .and_then(|n| n.trim_end_matches([',', ';']).parse().ok())
+        .unwrap_or_else(|| panic!("no count after {label:?} in: {text}"))
+}
+
+/// VGGT's S3DF of synthetic frame `id`, computed in this process with the services' models.
+fn expected_s3df(ns: &Namespace, mode: &str, tau: u64, id: u64) -> Vec<f32> {
+    let (p, _) = settings(ns, mode, tau, std::path::Path::new("/tmp"), &[]);
+    let vggt = r3dp_pipeline::models::vggt(&p).unwrap();
+    let probe = r3dp_transport::pattern::frame_header(0, p.views, p.height, p.width, p.proprio_dim);
+    let mut payload = vec![0u8; r3dp_schemas::WireHeader::payload_bytes(&probe).unwrap()];
+    let h = r3dp_pipeline::camera::synthetic::frame(&p, id, &mut payload);
+    let images = r3dp_pipeline::frame::images(&h, &payload).unwrap();
+    let taps = vggt.config().dpt_taps.to_vec();
+    r3dp_pipeline::models::s3df(&vggt, &images, &taps)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap()
+}
+
+/// Equal up to float reordering (the services and this process may split work differently).
+fn assert_close(got: &[f32], want: &[f32], id: u64) {
+    assert_eq!(got.len(), want.len(), "frame {id}: feature size");
+    let scale = want.iter().fold(1f32, |m, x| m.max(x.abs()));
+    let worst = got
+        .iter()
+        .zip(want)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
+    assert!(
+        worst <= 1e-4 * scale,
+        "frame {id}: R3DF differs from the frame's S3DF by {worst} (scale {scale})"
+    );
 }
 
 /// The paper's in-line placement: no slow-encoder process; the fast encoder runs VGGT itself on
@@ -587,10 +708,10 @@ fn inline_mode_encodes_key_frames_inside_the_fast_encoder_without_a_slow_process
     let ns = Namespace::unique("inline");
     let out = std::env::temp_dir().join(format!("r3dp-pipeline-{ns}"));
     let mut services = Vec::new();
-    for (name, bin) in [("fast-encoder", FAST), ("fuser", FUSER), ("policy", POLICY)] {
+    for name in ["fast-encoder", "fuser", "policy"] {
         services.push((
             name,
-            ChildGuard::spawn(command(bin, &ns, "inline", tau, &out, &[])),
+            ChildGuard::spawn(command(name, &ns, "inline", tau, &out, &[])),
         ));
     }
     for (_, s) in &mut services {
@@ -614,11 +735,20 @@ fn inline_mode_encodes_key_frames_inside_the_fast_encoder_without_a_slow_process
     });
     let stdout = p.stop();
     let _ = std::fs::remove_dir_all(&out);
-    assert!(
-        seen.r3df_key.len() as u64 >= frames / 2,
-        "only {} of {frames} R3DFs",
-        seen.r3df_key.len()
+    // Realtime delivery may drop frames before a busy fast encoder, but never silently.
+    let fast = &stdout["fast-encoder"];
+    let dropped = count_after(fast, "frames dropped");
+    assert_eq!(
+        seen.r3df_key.len() as u64 + dropped,
+        frames,
+        "every frame yields an R3DF or is counted as dropped: {fast}"
     );
+    let keys_seen = seen.r3df_key.keys().filter(|&&id| id % tau == 0).count() as u64;
+    assert!(keys_seen >= 1, "no key frame processed: {fast}");
+    assert_eq!(count_after(fast, "rebased"), keys_seen, "{fast}");
+    for (&id, r3df) in &seen.key_r3df {
+        assert_close(r3df, &expected_s3df(&ns, "inline", tau, id), id);
+    }
     for (&id, keys) in &seen.r3df_key {
         assert_eq!(keys.len(), 1, "frame {id}: R3DF count");
         let key = keys[0];
@@ -627,14 +757,9 @@ fn inline_mode_encodes_key_frames_inside_the_fast_encoder_without_a_slow_process
             assert_eq!(key, id, "a key frame's own VGGT feature is its R3DF");
         }
     }
-    assert!(
-        stdout["fast-encoder"].contains("rebased"),
-        "{}",
-        stdout["fast-encoder"]
-    );
 
     // A slow encoder does not belong in an in-line pipeline: a clear error, exit 1.
-    let slow = command(SLOW, &ns, "inline", tau, &out, &[])
+    let slow = command("slow-encoder", &ns, "inline", tau, &out, &[])
         .output()
         .expect("running slow-encoder");
     assert_eq!(slow.status.code(), Some(1));
@@ -681,9 +806,13 @@ fn a_frame_with_the_wrong_view_count_is_rejected_and_the_services_keep_running()
         std::thread::sleep(Duration::from_millis(5));
     }
     for stage in ["slow_encoder", "fast_encoder", "fuser", "policy"] {
-        let beat = std::fs::read_to_string(out.join("health").join(format!("{stage}.json")))
-            .unwrap_or_else(|e| panic!("{stage} heartbeat: {e}"));
-        assert!(beat.contains("\"pid\""), "{beat}");
+        let node = stage.replace('_', "-");
+        let beat = r3dp_telemetry::Heartbeat::read(
+            &out.join(node).join("health").join(format!("{stage}.json")),
+        )
+        .unwrap_or_else(|e| panic!("{stage} heartbeat: {e}"));
+        assert_eq!(beat.stage, stage);
+        assert!(beat.pid > 0 && beat.t_ns > 0, "{beat:?}");
     }
     let stdout = p.stop();
     let _ = std::fs::remove_dir_all(&out);

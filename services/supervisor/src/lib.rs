@@ -8,13 +8,11 @@ mod run;
 pub mod session;
 
 pub use config::{Config, ConfigError, DEFAULT_CONFIG};
-pub use run::{
-    Error, NodeReport, Outcome, RunReport, Status, Stopped, Supervisor, terminate, terminate_all,
-};
+pub use r3dp_transport::shutdown::{Stopped, terminate, terminate_all};
+pub use run::{Error, NodeReport, Outcome, RunReport, Status, Supervisor};
 
 use r3dp_telemetry::Histograms;
 use std::fmt::Write as _;
-
 
 /// Merges the services' histogram files into `<out>/histograms.json` and renders the end-of-run
 /// report: the per-stage latency table, then restarts and counters per service.

@@ -2,9 +2,9 @@
 //! messages and compare every stage's outputs with the recorded ones.
 
 use crate::config::{self, Camera, Config, Mode, Resolver, Source};
-use r3dp_schemas::Stage;
 use crate::session::{self, Comparison, Recorder, Session, SessionInfo, Tolerance};
 use crate::{Outcome, Supervisor};
+use r3dp_schemas::Stage;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::Ordering;

@@ -2,9 +2,10 @@
 //! policy with doubling back-off, kill hung services, shut everything down on SIGINT/SIGTERM.
 
 use crate::config::{Config, Node, RestartPolicy};
+use crossbeam::channel::{Receiver, Sender, unbounded};
 use r3dp_schemas::Stage;
 use r3dp_telemetry::Heartbeat;
-use crossbeam::channel::{Receiver, Sender, unbounded};
+use r3dp_transport::shutdown::terminate_all;
 use std::collections::VecDeque;
 use std::io::{BufRead, BufReader, Write};
 use std::os::unix::process::{CommandExt, ExitStatusExt};
@@ -355,9 +356,10 @@ impl Supervisor {
         let duration = self.config.pipeline.run_time();
         loop {
             let status = Status {
-                camera_finished: self.services.iter().any(|s| {
-                    s.node.stage == Some(Stage::Camera) && s.state == State::Finished
-                }),
+                camera_finished: self
+                    .services
+                    .iter()
+                    .any(|s| s.node.stage == Some(Stage::Camera) && s.state == State::Finished),
             };
             if done(&status) {
                 return Outcome::Completed;
@@ -478,9 +480,15 @@ impl Supervisor {
 
     /// SIGTERM to every child, SIGKILL after a grace period, reap all, clean up iceoryx2 resources.
     fn stop_all(&mut self) {
-        let mut children: Vec<&mut Child> =
-            self.services.iter_mut().filter_map(|s| s.child.as_mut()).collect();
-        for (i, stop) in terminate_all(&mut children, STOP_GRACE).into_iter().enumerate() {
+        let mut children: Vec<&mut Child> = self
+            .services
+            .iter_mut()
+            .filter_map(|s| s.child.as_mut())
+            .collect();
+        for (i, stop) in terminate_all(&mut children, STOP_GRACE)
+            .into_iter()
+            .enumerate()
+        {
             if stop.killed {
                 tracing::warn!(child = i, "did not stop within 1.5 s of SIGTERM; killed");
             }
@@ -495,45 +503,4 @@ impl Supervisor {
             drop(tp);
         }
     }
-}
-
-/// How one child stopped.
-#[derive(Debug, Clone, Copy)]
-pub struct Stopped {
-    /// Its exit status (`None` if it could not be reaped).
-    pub status: Option<ExitStatus>,
-    /// Whether it outlived the grace period and was SIGKILLed.
-    pub killed: bool,
-}
-
-/// Stops `child`: SIGTERM, then SIGKILL if it is still running after `grace`; reaps it.
-pub fn terminate(child: &mut Child, grace: Duration) -> Stopped {
-    terminate_all(&mut [child], grace)[0]
-}
-
-/// [`terminate`] for several children at once, with one shared grace period.
-pub fn terminate_all(children: &mut [&mut Child], grace: Duration) -> Vec<Stopped> {
-    for c in children.iter() {
-        // SAFETY: plain kill(2) on our own, not yet reaped, child.
-        unsafe {
-            libc::kill(c.id() as libc::pid_t, libc::SIGTERM);
-        }
-    }
-    let deadline = Instant::now() + grace;
-    children
-        .iter_mut()
-        .map(|c| {
-            let mut status = c.try_wait().ok().flatten();
-            while status.is_none() && Instant::now() < deadline {
-                std::thread::sleep(Duration::from_millis(10));
-                status = c.try_wait().ok().flatten();
-            }
-            let killed = status.is_none();
-            if killed {
-                let _ = c.kill();
-                status = c.wait().ok();
-            }
-            Stopped { status, killed }
-        })
-        .collect()
 }

@@ -30,7 +30,7 @@ pub enum Error {
         path: PathBuf,
         source: mcap::McapError,
     },
-    #[error("{path}: corrupt MCAP at {offset}: {what}")]
+    #[error("{path}: corrupt MCAP at byte offset {offset}: {what}")]
     Corrupt {
         path: PathBuf,
         offset: u64,

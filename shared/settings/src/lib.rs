@@ -455,10 +455,14 @@ impl Pipeline {
                         "source = \"replay\" needs replay = \"FILE.mcap\" (or a folder of them)",
                     ));
                 };
-                let first = first_replay_frame(path)
-                    .map_err(|m| bad("pipeline.camera.replay", m))?;
-                if (first.num_views, first.height, first.width, first.proprio_len)
-                    != (self.views, self.height, self.width, self.proprio_dim)
+                let first =
+                    first_replay_frame(path).map_err(|m| bad("pipeline.camera.replay", m))?;
+                if (
+                    first.num_views,
+                    first.height,
+                    first.width,
+                    first.proprio_len,
+                ) != (self.views, self.height, self.width, self.proprio_dim)
                 {
                     return Err(bad(
                         "pipeline.camera.replay",
@@ -603,8 +607,14 @@ mod tests {
         assert_eq!(key(&|p| p.rate_hz = 0.0), "pipeline.rate_hz");
         assert_eq!(key(&|p| p.duration = -1.0), "pipeline.duration");
         assert_eq!(key(&|p| p.namespace = "a b".into()), "pipeline.namespace");
-        assert_eq!(key(&|p| p.models.preset = "paper".into()), "pipeline.models.preset");
-        assert_eq!(key(&|p| p.camera.task = "juggle".into()), "pipeline.camera.task");
+        assert_eq!(
+            key(&|p| p.models.preset = "paper".into()),
+            "pipeline.models.preset"
+        );
+        assert_eq!(
+            key(&|p| p.camera.task = "juggle".into()),
+            "pipeline.camera.task"
+        );
         assert_eq!(key(&|p| p.camera.speed = -1.0), "pipeline.camera.speed");
         assert_eq!(
             key(&|p| p.camera.source = Source::Replay),
@@ -624,7 +634,8 @@ mod tests {
     fn a_bundle_that_exists_is_refused_until_the_services_can_load_it() {
         let dir = tempfile::tempdir().unwrap();
         std::fs::write(dir.path().join("r3dp.safetensors"), b"x").unwrap();
-        let mut p = Pipeline::from_toml("[pipeline.models]\nbundle = \"r3dp.safetensors\"\n").unwrap();
+        let mut p =
+            Pipeline::from_toml("[pipeline.models]\nbundle = \"r3dp.safetensors\"\n").unwrap();
         p.resolve_paths(dir.path());
         assert!(p.models.bundle.as_ref().unwrap().is_absolute());
         let e = p.validate().unwrap_err();
@@ -670,6 +681,9 @@ mod tests {
         let f = dir.path().join("p.toml");
         std::fs::write(&f, "[pipeline]\nnamespace = \"a\"\ntau = 0\n").unwrap();
         let e = Pipeline::load(&f).unwrap_err();
-        assert!(e.ends_with(":3: pipeline.tau: τ must be at least 1, got 0"), "{e}");
+        assert!(
+            e.ends_with(":3: pipeline.tau: τ must be at least 1, got 0"),
+            "{e}"
+        );
     }
 }

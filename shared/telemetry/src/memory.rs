@@ -5,8 +5,6 @@
 //! the `/dev/shm` mappings whose name starts with a given prefix — the iceoryx2 segments of one
 //! namespace. Linux only: elsewhere [`Memory::sample`] returns `None`.
 
-use std::fmt::Write as _;
-
 /// One sample, KiB. Serialises as a flat object of its fields (`rss_kib`, …).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct Memory {
@@ -53,25 +51,6 @@ impl Memory {
             shm_mapped_kib: 0,
             shm_resident_kib: 0,
         })
-    }
-
-    /// The sample as JSON object members (no braces), `<prefix>rss_kib:…`, for heartbeats.
-    pub fn json_fields(&self, prefix: &str) -> String {
-        let mut s = String::new();
-        for (k, v) in [
-            ("rss_kib", self.rss_kib),
-            ("peak_rss_kib", self.peak_rss_kib),
-            ("anon_kib", self.anon_kib),
-            ("shmem_kib", self.shmem_kib),
-            ("shm_mapped_kib", self.shm_mapped_kib),
-            ("shm_resident_kib", self.shm_resident_kib),
-        ] {
-            if !s.is_empty() {
-                s.push(',');
-            }
-            let _ = write!(s, "\"{prefix}{k}\":{v}");
-        }
-        s
     }
 }
 

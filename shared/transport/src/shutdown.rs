@@ -46,3 +46,44 @@ pub fn requested() -> bool {
 pub fn request() {
     flag().store(true, Ordering::Relaxed);
 }
+
+/// How one child stopped.
+#[derive(Debug, Clone, Copy)]
+pub struct Stopped {
+    /// Its exit status (`None` if it could not be reaped).
+    pub status: Option<std::process::ExitStatus>,
+    /// Whether it outlived the grace period and was SIGKILLed.
+    pub killed: bool,
+}
+
+/// Stops our own child `child` — the other end of this module: SIGTERM, then SIGKILL if it is still running after `grace`; reaps it.
+pub fn terminate(child: &mut std::process::Child, grace: Duration) -> Stopped {
+    terminate_all(&mut [child], grace)[0]
+}
+
+/// [`terminate`] for several children at once, with one shared grace period.
+pub fn terminate_all(children: &mut [&mut std::process::Child], grace: Duration) -> Vec<Stopped> {
+    for c in children.iter() {
+        // SAFETY: plain kill(2) on our own, not yet reaped, child.
+        unsafe {
+            libc::kill(c.id() as libc::pid_t, libc::SIGTERM);
+        }
+    }
+    let deadline = std::time::Instant::now() + grace;
+    children
+        .iter_mut()
+        .map(|c| {
+            let mut status = c.try_wait().ok().flatten();
+            while status.is_none() && std::time::Instant::now() < deadline {
+                std::thread::sleep(Duration::from_millis(10));
+                status = c.try_wait().ok().flatten();
+            }
+            let killed = status.is_none();
+            if killed {
+                let _ = c.kill();
+                status = c.wait().ok();
+            }
+            Stopped { status, killed }
+        })
+        .collect()
+}

@@ -49,7 +49,9 @@ impl Executor {
         lat.record_ns("action_latency", now.saturating_sub(h.t_obs_ns));
         let late = match sim_frame {
             // The next transition leads to frame `f + 1` and applies step `f + 1 − obs`.
-            Some(f) => (f + 1).saturating_sub(h.obs_frame_id).min(u64::from(h.horizon)),
+            Some(f) => (f + 1)
+                .saturating_sub(h.obs_frame_id)
+                .min(u64::from(h.horizon)),
             None => (0..h.horizon).filter(|&k| h.step_time_ns(k) <= now).count() as u64,
         };
         self.stale += late;

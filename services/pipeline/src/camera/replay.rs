@@ -76,7 +76,12 @@ impl ReplaySource {
 
     /// The next recorded frame as frame `id`, paced by the recording's log times over `speed`;
     /// `None` when every file is played.
-    pub fn next(&mut self, p: &Pipeline, id: u64, payload: &mut [u8]) -> Result<Option<FrameHeader>> {
+    pub fn next(
+        &mut self,
+        p: &Pipeline,
+        id: u64,
+        payload: &mut [u8],
+    ) -> Result<Option<FrameHeader>> {
         let (log, mut h, data) = loop {
             match self.frames.next() {
                 Some(f) => break f,

@@ -71,7 +71,13 @@ impl SimSource {
     }
 
     /// Frame `id`: one control period (except before the first frame), then both views rendered.
-    pub fn frame(&mut self, id: u64, due: Due, t_capture_ns: u64, payload: &mut [u8]) -> Result<FrameHeader> {
+    pub fn frame(
+        &mut self,
+        id: u64,
+        due: Due,
+        t_capture_ns: u64,
+        payload: &mut [u8],
+    ) -> Result<FrameHeader> {
         self.advance(due)?;
         let h = self.env.frame_header(id, t_capture_ns);
         let views = self.env.render();

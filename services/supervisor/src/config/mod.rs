@@ -138,7 +138,10 @@ fn check_nodes(
         let key = |k: &str| format!("nodes[{i}].{k}");
         let id = n.id.get_ref();
         if id.is_empty() || id.contains('/') {
-            return Err(err(&key("id"), format!("{id:?}: must be non-empty, no `/`")));
+            return Err(err(
+                &key("id"),
+                format!("{id:?}: must be non-empty, no `/`"),
+            ));
         }
         if let Some(first) = ids.insert(id, n.id.span().start) {
             return Err(err(
@@ -399,7 +402,10 @@ inputs = ["fuser/fused"]
     #[test]
     fn the_resolved_settings_are_what_the_services_load() {
         let dir = tempfile::tempdir().unwrap();
-        let text = GOOD.replace("tau = 4", &format!("tau = 4\nout = \"{}\"", dir.path().display()));
+        let text = GOOD.replace(
+            "tau = 4",
+            &format!("tau = 4\nout = \"{}\"", dir.path().display()),
+        );
         let c = parse("good.toml", &text, &resolver(dir.path())).unwrap();
         let path = c.write_resolved().unwrap();
         assert_eq!(Pipeline::load(&path).unwrap(), c.pipeline);

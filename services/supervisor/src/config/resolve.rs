@@ -58,8 +58,7 @@ impl Resolver {
 
     /// The `r3dp` binary, which runs the built-in services.
     pub(super) fn r3dp(&self) -> Result<PathBuf, String> {
-        self.resolve(R3DP).map_err(|e| {
-            format!("built-in services run as `r3dp <service>`, but the {e}")
-        })
+        self.resolve(R3DP)
+            .map_err(|e| format!("built-in services run as `r3dp <service>`, but the {e}"))
     }
 }
