@@ -152,6 +152,21 @@ impl Monitor {
         self.hist.record_count(&self.metric(what), n);
     }
 
+    /// Takes a received frame if it fits the loaded models (recording its queue wait); otherwise
+    /// counts and logs the rejection, and the loop skips it.
+    pub fn accept(&mut self, p: &r3dp_settings::Pipeline, h: &r3dp_schemas::FrameHeader) -> bool {
+        match crate::frame::check(p, h) {
+            Ok(()) => {
+                self.received(h);
+                true
+            }
+            Err(e) => {
+                self.reject(&e);
+                false
+            }
+        }
+    }
+
     /// Counts a rejected input and logs why.
     pub fn reject(&mut self, e: &anyhow::Error) {
         self.rejected += 1;

@@ -3,7 +3,7 @@
 
 use anyhow::Result;
 use candle_core::{Device, Tensor};
-use r3dp_schemas::{Stage, TensorHeader};
+use r3dp_schemas::{FrameHeader, Stage, TensorHeader, TensorKind};
 use r3dp_transport::{Publisher, Received, SendReport};
 
 /// Sends `t` (f32) with `header` (its kind, frame ids and stage times set by the caller).
@@ -42,6 +42,26 @@ pub fn read_tensor(r: &Received<TensorHeader>) -> Result<Tensor> {
     Ok(Tensor::from_slice(r.payload_f32()?, dims, &Device::Cpu)?)
 }
 
+/// The header of a feature tensor (S3DF, R3DF) computed for `frame`: its ids, capture time, taps and
+/// the camera's send time as the camera stage's done time.
+pub fn feature_header(
+    kind: TensorKind,
+    frame: &FrameHeader,
+    key: u64,
+    taps: &[u32],
+) -> TensorHeader {
+    let mut h = TensorHeader {
+        kind: kind as u32,
+        source_frame_id: frame.frame_id,
+        keyframe_id: key,
+        t_capture_ns: frame.t_capture_ns,
+        ..Default::default()
+    };
+    h.set_taps(taps);
+    h.stage_done_ns[Stage::Camera as usize] = frame.meta.t_send_ns;
+    h
+}
+
 /// Marks stage `s` done at `now` in a tensor header.
 pub fn stamp(h: &mut TensorHeader, s: Stage, now: u64) {
     h.stage_done_ns[s as usize] = now;
@@ -50,7 +70,7 @@ pub fn stamp(h: &mut TensorHeader, s: Stage, now: u64) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use r3dp_schemas::{Delivery, Namespace, Stream, TensorKind};
+    use r3dp_schemas::{Delivery, Namespace, Stream};
     use r3dp_transport::{PortOptions, ReadMode, Transport};
 
     #[test]

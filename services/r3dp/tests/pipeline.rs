@@ -480,7 +480,18 @@ fn bad_camera_sources_are_clear_errors() {
         ..Default::default()
     };
     r3dp_sim::episode::record(r3dp_sim::Task::PickPlace, 0, config, &paper, || {}).unwrap();
-    let bytes = std::fs::read(&paper).unwrap();
+    // A truncated recording at the pipeline's own resolution: its first frame fits, so the cut is
+    // found when the camera reads the file.
+    let fits = dir.join("fits.mcap");
+    r3dp_sim::episode::record(
+        r3dp_sim::Task::PickPlace,
+        0,
+        r3dp_sim::EnvConfig::default(),
+        &fits,
+        || {},
+    )
+    .unwrap();
+    let bytes = std::fs::read(&fits).unwrap();
     let cut = dir.join("cut.mcap");
     std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
     let camera_err = |args: &[&str]| {
