@@ -401,20 +401,18 @@ fn a_lockstep_simulator_run_is_bit_identical_when_a_service_is_slower() {
     );
 }
 
+/// A scripted-expert pick-place episode of `seed` recorded to `path`.
+fn record_pick_place(seed: u64, config: r3dp_sim::EnvConfig, path: &std::path::Path) {
+    r3dp_sim::episode::record(r3dp_sim::Task::PickPlace, seed, config, path, || {}).unwrap();
+}
+
 /// Replay publishes the recorded frames bit for bit (pixels, K, T_cw, proprio), ids consecutive.
 #[test]
 fn replaying_a_recording_publishes_its_frames_bit_exact() {
     let _one = one_pipeline();
     let dir = std::env::temp_dir().join(format!("r3dp-replay-{}", std::process::id()));
     let file = dir.join("ep.mcap");
-    r3dp_sim::episode::record(
-        r3dp_sim::Task::PickPlace,
-        5,
-        r3dp_sim::EnvConfig::default(),
-        &file,
-        || {},
-    )
-    .unwrap();
+    record_pick_place(5, r3dp_sim::EnvConfig::default(), &file);
     let ep = r3dp_sim::Episode::read(&file).unwrap();
     let ns = Namespace::unique("replay");
     let out = dir.join("out");
@@ -479,18 +477,11 @@ fn bad_camera_sources_are_clear_errors() {
         height: 168,
         ..Default::default()
     };
-    r3dp_sim::episode::record(r3dp_sim::Task::PickPlace, 0, config, &paper, || {}).unwrap();
+    record_pick_place(0, config, &paper);
     // A truncated recording at the pipeline's own resolution: its first frame fits, so the cut is
     // found when the camera reads the file.
     let fits = dir.join("fits.mcap");
-    r3dp_sim::episode::record(
-        r3dp_sim::Task::PickPlace,
-        0,
-        r3dp_sim::EnvConfig::default(),
-        &fits,
-        || {},
-    )
-    .unwrap();
+    record_pick_place(0, r3dp_sim::EnvConfig::default(), &fits);
     let bytes = std::fs::read(&fits).unwrap();
     let cut = dir.join("cut.mcap");
     std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
