@@ -298,8 +298,17 @@ impl Pipeline {
         }
     }
 
-    /// Applies command-line overrides and checks the result again.
+    /// Applies command-line overrides and checks the result again; on an error the settings are left
+    /// as they were.
     pub fn apply(&mut self, o: &Overrides) -> Result<(), SettingsError> {
+        let mut next = self.clone();
+        next.set(o);
+        next.validate()?;
+        *self = next;
+        Ok(())
+    }
+
+    fn set(&mut self, o: &Overrides) {
         if let Some(v) = &o.namespace {
             self.namespace = v.clone();
         }
@@ -321,7 +330,6 @@ impl Pipeline {
         if let Some(v) = &o.camera {
             self.camera = v.clone();
         }
-        self.validate()
     }
 
     /// Every check, in key order; the first failure is returned.
@@ -652,7 +660,7 @@ mod tests {
             })
             .unwrap_err();
         assert_eq!(e.key, "pipeline.tau");
-        let mut p = Pipeline::default();
+        assert_eq!(p, Pipeline::default(), "a failed override changes nothing");
         let replay = Camera {
             source: Source::Replay,
             replay: Some("/nonexistent.mcap".into()),

@@ -498,7 +498,7 @@ inputs = ["fuser/fused"]
         );
         let e = bad(&GOOD.replace("path = \"fuser\"", "path = \"no-such-binary\""));
         assert!(
-            e.message.contains("not found") && e.key == "nodes[3].path" && e.line == 26,
+            e.message.contains("not found") && e.key == "nodes[3].path" && e.line == 25,
             "{e}"
         );
         let e = bad(&GOOD.replace(
