@@ -565,8 +565,8 @@ pub fn replay_files(path: &Path) -> Result<Vec<PathBuf>, String> {
     }
 }
 
-/// 1-based line of a byte offset.
-fn line_of_offset(text: &str, offset: usize) -> usize {
+/// 1-based line of a byte offset in `text`.
+pub fn line_of_offset(text: &str, offset: usize) -> usize {
     text[..offset.min(text.len())].matches('\n').count() + 1
 }
 

@@ -22,7 +22,7 @@ pub fn line_of(text: &str, key: &str) -> Option<usize> {
             best = Some(span.start);
         }
     }
-    best.map(|offset| text[..offset.min(text.len())].matches('\n').count() + 1)
+    best.map(|offset| crate::line_of_offset(text, offset))
 }
 
 #[cfg(test)]

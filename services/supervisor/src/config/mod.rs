@@ -16,6 +16,7 @@ pub use raw::RestartPolicy;
 pub use resolve::Resolver;
 
 use r3dp_schemas::Stage;
+use r3dp_settings::line_of_offset;
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -74,11 +75,6 @@ pub struct Config {
 /// Cores this process may run on.
 pub fn available_cores() -> usize {
     std::thread::available_parallelism().map_or(1, |n| n.get())
-}
-
-/// 1-based line of a byte offset.
-fn line_of_offset(text: &str, offset: usize) -> usize {
-    text[..offset.min(text.len())].matches('\n').count() + 1
 }
 
 /// Parses and checks `text` (the contents of `file`).
