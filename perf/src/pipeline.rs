@@ -73,6 +73,9 @@ impl System {
 struct Run {
     system: System,
     inline: bool,
+    /// The settings it ran with, as the supervisor's overrides spell them.
+    mode: Mode,
+    tau: u64,
     hist: Histograms,
     /// Heartbeat counters by node id.
     beats: Vec<(String, Heartbeat)>,
@@ -84,6 +87,14 @@ impl Run {
             "in line"
         } else {
             "own process"
+        }
+    }
+
+    /// `--mode M --tau T` (τ left out where the mode ignores it or the slow encoder never fires).
+    fn settings(&self) -> String {
+        match (self.mode, self.system) {
+            (Mode::Naive, _) | (_, System::FastAlone) => format!("`--mode {}`", self.mode.as_str()),
+            _ => format!("`--mode {} --tau {}`", self.mode.as_str(), self.tau),
         }
     }
 
@@ -220,6 +231,8 @@ pub fn run(a: Args) -> Result<()> {
         runs.push(Run {
             system,
             inline,
+            mode,
+            tau,
             hist: Histograms::from_json(&text)?,
             beats: report
                 .nodes
@@ -251,15 +264,18 @@ pub fn run(a: Args) -> Result<()> {
 
 /// Every stage's summary of every run.
 fn csv(runs: &[Run]) -> String {
-    let mut csv =
-        String::from("system,placement,stage,count,p50_ns,p90_ns,p99_ns,p999_ns,max_ns,mean_ns\n");
+    let mut csv = String::from(
+        "system,placement,mode,tau,stage,count,p50_ns,p90_ns,p99_ns,p999_ns,max_ns,mean_ns\n",
+    );
     for r in runs {
         for s in r.hist.summaries() {
             let _ = writeln!(
                 csv,
-                "{},{},{},{},{},{},{},{},{},{:.0}",
+                "{},{},{},{},{},{},{},{},{},{},{},{:.0}",
                 r.system.name(),
                 r.placement(),
+                r.mode.as_str(),
+                r.tau,
                 s.stage,
                 s.count,
                 s.p50_ns,
@@ -327,9 +343,11 @@ fn render(runs: &[Run], a: &Args, transport_md: Option<&str>) -> String {
          service processes of each configuration through the supervisor, replaying the same scripted \
          pick-place recording at 10 Hz; CPU presets, one thread per service; {}. Obs encoder = \
          capture → fused embedding (`fuser.end_to_end`); action = capture → chunk \
-         (`policy.end_to_end`); misses = outputs later than the 100 ms control period. ms.\n\n\
-         | system | placement | obs p50 | obs p90 | obs p99 | obs p99.9 | obs max | obs mean | action p50 | action p99 | action mean | chunks | obs misses | action misses |\n\
-         |---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
+         (`policy.end_to_end`); misses = outputs later than the 100 ms control period. ms. Both naive rows run \
+         the same variant, DP+VGGT+MVFF — VGGT on every frame into MVFF with PRoPE, no TFPNet — \
+         in its own process (`--mode naive`) and in line (`--mode inline --tau 1`).\n\n\
+         | system | placement | settings | obs p50 | obs p90 | obs p99 | obs p99.9 | obs max | obs mean | action p50 | action p99 | action mean | chunks | obs misses | action misses |\n\
+         |---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
         a.seconds,
         flags,
         if a.no_pin {
@@ -345,18 +363,20 @@ fn render(runs: &[Run], a: &Args, transport_md: Option<&str>) -> String {
         ) else {
             let _ = writeln!(
                 s,
-                "| {} | {} | no samples ||||||||||||",
+                "| {} | {} | {} | no samples ||||||||||||",
                 r.system.name(),
-                r.placement()
+                r.placement(),
+                r.settings()
             );
             continue;
         };
         let n = |v: Option<u64>| v.map_or("-".into(), |v| v.to_string());
         let _ = writeln!(
             s,
-            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
             r.system.name(),
             r.placement(),
+            r.settings(),
             ms(o.p50_ns as f64),
             ms(o.p90_ns as f64),
             ms(o.p99_ns as f64),

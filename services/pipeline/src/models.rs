@@ -55,14 +55,22 @@ pub fn tfpnet(p: &Pipeline) -> Result<tfpnet::Tfpnet> {
     )?)
 }
 
-/// The encoder variant a mode runs. Naive mode is DP+VGGT+MVFF — VGGT on every frame into the same
-/// MVFF-with-PRoPE fusion R3DP uses — so the naive baseline differs from R3DP only by where its 3-D
-/// tokens come from, in its own process and in line (`inline` at τ = 1) alike.
+/// The encoder variant a pipeline runs. When every frame gets its own S3DF (naive mode; lockstep or
+/// inline at τ = 1) no TFPNet step ever runs: that is DP+VGGT+MVFF — VGGT on every frame into the
+/// same MVFF-with-PRoPE fusion R3DP uses — in its own process (naive) and in line (`inline` at τ = 1)
+/// alike, so the naive baseline differs from R3DP only by where its 3-D tokens come from. Realtime
+/// at τ = 1 stays R3DP: it never waits, so TFPNet carries the frames whose S3DF is late.
 pub fn variant(p: &Pipeline) -> Variant {
-    match p.mode {
-        Mode::Naive => Variant::DpVggtMvff,
-        Mode::Realtime | Mode::Lockstep | Mode::Inline => Variant::R3dp,
+    if p.key_period() == 1 && p.mode != Mode::Realtime {
+        Variant::DpVggtMvff
+    } else {
+        Variant::R3dp
     }
+}
+
+/// Whether the fast encoder runs TFPNet between key frames (only R3DP does).
+pub fn runs_tfpnet(p: &Pipeline) -> bool {
+    variant(p) == Variant::R3dp
 }
 
 /// The observation encoder with seeded weights.
@@ -103,4 +111,31 @@ pub fn s3df(model: &vggt::Vggt, images: &Tensor, taps: &[usize]) -> Result<Tenso
         .map(|t| t.narrow(1, vggt::PATCH_START_IDX, t.dim(1)? - vggt::PATCH_START_IDX))
         .collect::<candle_core::Result<Vec<_>>>()?;
     Ok(Tensor::stack(&patches, 0)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn pipeline(mode: Mode, tau: u64) -> Pipeline {
+        Pipeline {
+            mode,
+            tau,
+            ..Pipeline::default()
+        }
+    }
+
+    #[test]
+    fn every_frame_its_own_s3df_is_dp_vggt_mvff_in_both_placements() {
+        for (mode, tau) in [(Mode::Naive, 8), (Mode::Inline, 1), (Mode::Lockstep, 1)] {
+            let p = pipeline(mode, tau);
+            assert_eq!(variant(&p), Variant::DpVggtMvff, "{mode:?} τ = {tau}");
+            assert!(!runs_tfpnet(&p), "{mode:?} τ = {tau}");
+        }
+        for (mode, tau) in [(Mode::Realtime, 1), (Mode::Inline, 2), (Mode::Lockstep, 8)] {
+            let p = pipeline(mode, tau);
+            assert_eq!(variant(&p), Variant::R3dp, "{mode:?} τ = {tau}");
+            assert!(runs_tfpnet(&p), "{mode:?} τ = {tau}");
+        }
+    }
 }
