@@ -13,6 +13,7 @@ mod models;
 mod pipeline;
 mod plot;
 mod sim;
+mod train_step;
 mod transport;
 mod vggt;
 
@@ -42,6 +43,9 @@ enum Cmd {
     Memory(memory::Args),
     /// Simulator steps/s (physics + both views) and scripted-expert success rates.
     Sim(sim::Args),
+    /// One training step of each network the trainers run, candle's autograd kernels vs r3dp-nn's,
+    /// at 1 and 2 threads: forward/backward/optimizer, samples/s, GFLOP/s, per layer type.
+    TrainStep(train_step::Args),
     /// Print the per-stage table of histogram files written by the services (`<out>/<stage>.json`),
     /// each stage prefixed by its folder's name.
     Summary {
@@ -78,6 +82,7 @@ fn main() {
         Cmd::Transport(a) => transport::run(a),
         Cmd::Models(a) => models::run(a),
         Cmd::Vggt(a) => vggt::run(a),
+        Cmd::TrainStep(a) => train_step::run(a),
         Cmd::Sim(a) => sim::run(a),
         Cmd::Pipeline(a) => pipeline::run(a),
         Cmd::Memory(a) => memory::run(a),

@@ -14,8 +14,9 @@
 
 use crate::{Error, Result};
 use candle_core::{D, DType, Module, Tensor};
-use candle_nn::{GroupNorm, Init, Linear, VarBuilder};
+use candle_nn::{Init, Linear, VarBuilder};
 use r3dp_nn::conv::{conv_transpose1d, conv1d};
+use r3dp_nn::norm::GroupNorm;
 
 /// Architecture, with the original constructor's argument names.
 #[derive(Debug, Clone, PartialEq, serde::Deserialize)]
@@ -153,7 +154,7 @@ impl Conv1dBlock {
                     up: bound,
                 },
             )?,
-            norm: candle_nn::group_norm(groups, c_out, 1e-5, vb.pp("1"))?,
+            norm: GroupNorm::new(groups, c_out, 1e-5, vb.pp("1"))?,
         })
     }
 

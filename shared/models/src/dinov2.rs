@@ -287,9 +287,7 @@ impl DinoV2 {
         }
         let (gh, gw) = (h / PATCH, w / PATCH);
         let c = self.cfg.embed_dim;
-        let x = images
-            .conv2d(&self.proj_w, 0, PATCH, 1, 1)?
-            .broadcast_add(&self.proj_b.reshape((1, c, 1, 1))?)?;
+        let x = r3dp_nn::conv::conv2d(images, &self.proj_w, Some(&self.proj_b), PATCH, 0)?;
         let x = x.flatten_from(2)?.transpose(1, 2)?; // (b, gh·gw, C)
         let cls = (self
             .cls_token

@@ -14,8 +14,10 @@
 
 use crate::{Error, Result};
 use candle_core::{Module, Tensor};
-use candle_nn::{GroupNorm, Init, VarBuilder};
+use candle_nn::{Init, VarBuilder};
+use r3dp_nn::conv::conv2d;
 use r3dp_nn::conv::max_pool2d_k3s2p1;
+use r3dp_nn::norm::GroupNorm;
 
 /// How images in [0, 1] are normalised before the stem.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Deserialize)]
@@ -44,7 +46,7 @@ fn conv(c_in: usize, c_out: usize, k: usize, vb: VarBuilder) -> candle_core::Res
 }
 
 fn gn(c: usize, vb: VarBuilder) -> candle_core::Result<GroupNorm> {
-    candle_nn::group_norm(c / 16, c, 1e-5, vb)
+    GroupNorm::new(c / 16, c, 1e-5, vb)
 }
 
 struct BasicBlock {
@@ -81,11 +83,11 @@ impl Module for BasicBlock {
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         let h = self
             .bn1
-            .forward(&x.conv2d(&self.conv1, 1, self.stride, 1, 1)?)?
+            .forward(&conv2d(x, &self.conv1, None, self.stride, 1)?)?
             .relu()?;
-        let h = self.bn2.forward(&h.conv2d(&self.conv2, 1, 1, 1, 1)?)?;
+        let h = self.bn2.forward(&conv2d(&h, &self.conv2, None, 1, 1)?)?;
         let identity = match &self.downsample {
-            Some((w, norm)) => norm.forward(&x.conv2d(w, 0, self.stride, 1, 1)?)?,
+            Some((w, norm)) => norm.forward(&conv2d(x, w, None, self.stride, 0)?)?,
             None => x.clone(),
         };
         (h + identity)?.relu()
@@ -185,7 +187,7 @@ impl ResNet18Gn {
         let x = x.broadcast_sub(&mean)?.broadcast_div(&std)?;
         let x = self
             .bn1
-            .forward(&x.conv2d(&self.conv1, 3, 2, 1, 1)?)?
+            .forward(&conv2d(&x, &self.conv1, None, 2, 3)?)?
             .relu()?;
         let mut x = max_pool2d_k3s2p1(&x)?;
         for b in &self.layers {
@@ -265,6 +267,40 @@ mod tests {
         vars.extend(vm.all_vars());
         let r = r3dp_nn::gradcheck::check(|t| block.forward(&t[0]), &vars, 8).unwrap();
         assert!(r.max_rel_err < 1e-4, "{r:?}");
+    }
+
+    /// Backward at every size class the forward accepts: odd and even heights and widths, so each
+    /// stride-2 layer sees both parities (84×154 failed with candle's conv2d backward).
+    #[test]
+    fn backward_works_on_a_grid_of_odd_and_even_sizes() {
+        let vm = VarMap::new();
+        let net = ResNet18Gn::new(
+            Normalization::DiffusionPolicy,
+            16,
+            r3dp_nn::seeded_vars(4, &vm, DType::F32, &Device::Cpu),
+        )
+        .unwrap();
+        for h in [32, 33, 45, 84, 126] {
+            for w in [32, 39, 61, 154, 155] {
+                let x = Var::from_tensor(
+                    &Tensor::from_vec(
+                        r3dp_nn::init::randn_f32(5, 3 * h * w),
+                        (1, 3, h, w),
+                        &Device::Cpu,
+                    )
+                    .unwrap(),
+                )
+                .unwrap();
+                let g = net
+                    .pooled(x.as_tensor())
+                    .and_then(|p| Ok(p.sqr()?.sum_all()?.backward()?))
+                    .unwrap_or_else(|e| panic!("{h}×{w}: {e}"));
+                assert_eq!(g.get(&x).unwrap().dims(), &[1, 3, h, w], "{h}×{w}");
+                for v in vm.all_vars() {
+                    assert!(g.get(&v).is_some(), "{h}×{w}: a parameter got no gradient");
+                }
+            }
+        }
     }
 
     #[test]

@@ -1,6 +1,362 @@
-//! Convolutions and pooling whose gradients candle 0.11.1 gets wrong or lacks.
+//! Convolutions and pooling whose gradients candle 0.11.1 gets wrong, lacks, or computes slowly.
 
-use candle_core::{D, Result, Tensor};
+use crate::cpu::{Mat, Real, gemm, slice};
+use candle_core::backend::BackendStorage;
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, D, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+/// The geometry of a 2-D convolution window over a `(c, h, w)` input: kernel `kh × kw`, the same
+/// stride and zero padding on both axes, dilation 1.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Window {
+    c: usize,
+    h: usize,
+    w: usize,
+    kh: usize,
+    kw: usize,
+    stride: usize,
+    pad: usize,
+    ho: usize,
+    wo: usize,
+}
+
+impl Window {
+    fn new(
+        (c, h, w): (usize, usize, usize),
+        (kh, kw): (usize, usize),
+        stride: usize,
+        pad: usize,
+    ) -> Result<Self> {
+        if stride == 0 {
+            candle_core::bail!("conv2d: stride must be at least 1");
+        }
+        let out = |n: usize, k: usize| (n + 2 * pad).checked_sub(k).map(|d| d / stride + 1);
+        let (Some(ho), Some(wo)) = (out(h, kh), out(w, kw)) else {
+            candle_core::bail!(
+                "conv2d: input {h}×{w} padded by {pad} is smaller than the kernel {kh}×{kw}"
+            );
+        };
+        Ok(Self {
+            c,
+            h,
+            w,
+            kh,
+            kw,
+            stride,
+            pad,
+            ho,
+            wo,
+        })
+    }
+
+    /// Output positions per image.
+    fn positions(&self) -> usize {
+        self.ho * self.wo
+    }
+
+    /// Length of one patch row, `c · kh · kw`.
+    fn patch(&self) -> usize {
+        self.c * self.kh * self.kw
+    }
+
+    /// The outputs `o` whose tap `k` lands inside an axis of `n` inputs: `lo..hi`, with input
+    /// `o · stride + k − pad`.
+    fn valid(&self, k: usize, n: usize, n_out: usize) -> (usize, usize) {
+        let s = self.stride;
+        let lo = self.pad.saturating_sub(k).div_ceil(s);
+        let hi = (n + self.pad).saturating_sub(k).div_ceil(s).min(n_out);
+        (lo.min(hi), hi)
+    }
+
+    /// One image `(c, h, w)` → its columns `(c·kh·kw, ho·wo)`: row `(ci, ky, kx)` holds that tap
+    /// for every output position, zeros where the window hangs over the padding.
+    fn im2col<T: Real>(&self, x: &[T], cols: &mut [T]) {
+        let (hw, n) = (self.h * self.w, self.positions());
+        let (ylo_hi, xlo_hi): (Vec<_>, Vec<_>) = (
+            (0..self.kh)
+                .map(|k| self.valid(k, self.h, self.ho))
+                .collect(),
+            (0..self.kw)
+                .map(|k| self.valid(k, self.w, self.wo))
+                .collect(),
+        );
+        for ci in 0..self.c {
+            let plane = &x[ci * hw..][..hw];
+            for ky in 0..self.kh {
+                let (ylo, yhi) = ylo_hi[ky];
+                for kx in 0..self.kw {
+                    let (xlo, xhi) = xlo_hi[kx];
+                    let row = &mut cols[((ci * self.kh + ky) * self.kw + kx) * n..][..n];
+                    row[..ylo * self.wo].fill(T::ZERO);
+                    row[yhi * self.wo..].fill(T::ZERO);
+                    for oy in ylo..yhi {
+                        let line = &plane[(oy * self.stride + ky - self.pad) * self.w..][..self.w];
+                        let d = &mut row[oy * self.wo..][..self.wo];
+                        d[..xlo].fill(T::ZERO);
+                        d[xhi..].fill(T::ZERO);
+                        let first = xlo * self.stride + kx - self.pad;
+                        if self.stride == 1 {
+                            d[xlo..xhi].copy_from_slice(&line[first..first + xhi - xlo]);
+                        } else {
+                            for (j, v) in d[xlo..xhi].iter_mut().enumerate() {
+                                *v = line[first + j * self.stride];
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// The adjoint of [`Window::im2col`]: columns of one image summed back into `(c, h, w)`.
+    /// Knows the input size, so odd sizes under a stride come back with their true shape.
+    fn col2im<T: Real>(&self, cols: &[T], x: &mut [T]) {
+        let (hw, n) = (self.h * self.w, self.positions());
+        x.fill(T::ZERO);
+        for ci in 0..self.c {
+            let plane = &mut x[ci * hw..][..hw];
+            for ky in 0..self.kh {
+                let (ylo, yhi) = self.valid(ky, self.h, self.ho);
+                for kx in 0..self.kw {
+                    let (xlo, xhi) = self.valid(kx, self.w, self.wo);
+                    let row = &cols[((ci * self.kh + ky) * self.kw + kx) * n..][..n];
+                    for oy in ylo..yhi {
+                        let line =
+                            &mut plane[(oy * self.stride + ky - self.pad) * self.w..][..self.w];
+                        let src = &row[oy * self.wo..][..self.wo];
+                        let first = xlo * self.stride + kx - self.pad;
+                        for (j, &v) in src[xlo..xhi].iter().enumerate() {
+                            line[first + j * self.stride] += v;
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Splits `0..n` into about one contiguous range per thread of the current pool.
+fn ranges(n: usize) -> Vec<std::ops::Range<usize>> {
+    let parts = rayon::current_num_threads().clamp(1, n.max(1));
+    (0..parts)
+        .map(|p| p * n / parts..(p + 1) * n / parts)
+        .collect()
+}
+
+/// Forward: `(x (b, c, h, w), w (c_out, c·kh·kw))` → `y (b, c_out, ho, wo)`; per image one
+/// im2col into a buffer of its own and one gemm, images in parallel.
+struct Conv2dOp(Window);
+
+/// `(x, dy)` → `dw (c_out, c·kh·kw)`: per image `dy_b · cols_bᵀ`, summed.
+struct Conv2dGradWeight(Window);
+
+/// `(dy, w)` → `dx (b, c, h, w)`: per image `col2im(wᵀ · dy_b)`.
+struct Conv2dGradInput(Window);
+
+macro_rules! float_op2 {
+    ($name:expr, $s1:expr, $l1:expr, $s2:expr, $l2:expr, |$a:ident, $b:ident| $body:expr) => {
+        match ($s1, $s2) {
+            (CpuStorage::F32(a), CpuStorage::F32(b)) => {
+                let ($a, $b) = (slice(a, $l1, $name)?, slice(b, $l2, $name)?);
+                CpuStorage::F32($body)
+            }
+            (CpuStorage::F64(a), CpuStorage::F64(b)) => {
+                let ($a, $b) = (slice(a, $l1, $name)?, slice(b, $l2, $name)?);
+                CpuStorage::F64($body)
+            }
+            (a, b) => candle_core::bail!(
+                "{}: unsupported dtypes {:?} and {:?} (f32 or f64, both the same)",
+                $name,
+                a.dtype(),
+                b.dtype()
+            ),
+        }
+    };
+}
+
+impl Window {
+    fn forward<T: Real>(&self, x: &[T], w: &[T], c_out: usize) -> Vec<T> {
+        let (n, k, img) = (self.positions(), self.patch(), self.c * self.h * self.w);
+        let mut y = vec![T::ZERO; x.len() / img * c_out * n];
+        y.par_chunks_mut(c_out * n)
+            .zip(x.par_chunks(img))
+            .for_each_init(
+                || vec![T::ZERO; k * n],
+                |cols, (y, x)| {
+                    self.im2col(x, cols);
+                    gemm((c_out, n, k), y, false, Mat::rows(w, k), Mat::rows(cols, n));
+                },
+            );
+        y
+    }
+
+    fn grad_weight<T: Real>(&self, x: &[T], dy: &[T], c_out: usize) -> Vec<T> {
+        let (n, k, img) = (self.positions(), self.patch(), self.c * self.h * self.w);
+        let b = x.len() / img;
+        let partial: Vec<Vec<T>> = ranges(b)
+            .into_par_iter()
+            .map(|r| {
+                let (mut acc, mut cols) = (vec![T::ZERO; c_out * k], vec![T::ZERO; k * n]);
+                for (j, i) in r.enumerate() {
+                    self.im2col(&x[i * img..][..img], &mut cols);
+                    let g = &dy[i * c_out * n..][..c_out * n];
+                    gemm(
+                        (c_out, k, n),
+                        &mut acc,
+                        j > 0,
+                        Mat::rows(g, n),
+                        Mat::transposed(&cols, n),
+                    );
+                }
+                acc
+            })
+            .collect();
+        let mut dw = vec![T::ZERO; c_out * k];
+        for p in &partial {
+            for (d, &v) in dw.iter_mut().zip(p) {
+                *d += v;
+            }
+        }
+        dw
+    }
+
+    fn grad_input<T: Real>(&self, dy: &[T], w: &[T], c_out: usize) -> Vec<T> {
+        let (n, k, img) = (self.positions(), self.patch(), self.c * self.h * self.w);
+        let mut dx = vec![T::ZERO; dy.len() / (c_out * n) * img];
+        dx.par_chunks_mut(img)
+            .zip(dy.par_chunks(c_out * n))
+            .for_each_init(
+                || vec![T::ZERO; k * n],
+                |cols, (dx, g)| {
+                    gemm(
+                        (k, n, c_out),
+                        cols,
+                        false,
+                        Mat::transposed(w, k),
+                        Mat::rows(g, n),
+                    );
+                    self.col2im(cols, dx);
+                },
+            );
+        dx
+    }
+}
+
+impl CustomOp2 for Conv2dOp {
+    fn name(&self) -> &'static str {
+        "r3dp-conv2d"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let g = self.0;
+        let (b, c_out) = (l1.dims()[0], l2.dims()[0]);
+        let out = float_op2!(self.name(), s1, l1, s2, l2, |x, w| g.forward(x, w, c_out));
+        Ok((out, Shape::from((b, c_out, g.ho, g.wo))))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let g = self.0;
+        let grad = grad.contiguous()?;
+        let dx = if x.track_op() {
+            Some(grad.apply_op2_no_bwd(w, &Conv2dGradInput(g))?)
+        } else {
+            None
+        };
+        let dw = if w.track_op() {
+            Some(x.apply_op2_no_bwd(&grad, &Conv2dGradWeight(g))?)
+        } else {
+            None
+        };
+        Ok((dx, dw))
+    }
+}
+
+impl CustomOp2 for Conv2dGradWeight {
+    fn name(&self) -> &'static str {
+        "r3dp-conv2d-grad-weight"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let g = self.0;
+        let c_out = l2.dims()[1];
+        let out = float_op2!(self.name(), s1, l1, s2, l2, |x, dy| g
+            .grad_weight(x, dy, c_out));
+        Ok((out, Shape::from((c_out, g.patch()))))
+    }
+}
+
+impl CustomOp2 for Conv2dGradInput {
+    fn name(&self) -> &'static str {
+        "r3dp-conv2d-grad-input"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let g = self.0;
+        let (b, c_out) = (l1.dims()[0], l1.dims()[1]);
+        let out = float_op2!(self.name(), s1, l1, s2, l2, |dy, w| g
+            .grad_input(dy, w, c_out));
+        Ok((out, Shape::from((b, g.c, g.h, g.w))))
+    }
+}
+
+/// 2-D convolution, PyTorch semantics (dilation 1, groups 1): `x` `(b, c_in, h, w)`, `w`
+/// `(c_out, c_in, kh, kw)`, optional `bias` `(c_out)`, the same stride and zero padding on both axes.
+///
+/// With nothing tracked (inference) it is candle's built-in conv2d. In training it is one op per
+/// direction — per image an im2col into a buffer of its own and one gemm, images in parallel:
+/// candle's conv2d backward goes through a direct transposed convolution that costs several times
+/// the forward, and it fails with a shape mismatch whenever a stride maps two input sizes to one
+/// output size (9×16 and 9×15 both give 5×8 under stride 2), because it infers the input size
+/// from the output. The input gradient here is a col2im that knows it.
+pub fn conv2d(
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    stride: usize,
+    padding: usize,
+) -> Result<Tensor> {
+    let (_, c_in, h, wd) = x.dims4()?;
+    let (c_out, c_in_w, kh, kw) = w.dims4()?;
+    if c_in != c_in_w {
+        candle_core::bail!("conv2d: input has {c_in} channels, kernel expects {c_in_w}");
+    }
+    let g = Window::new((c_in, h, wd), (kh, kw), stride, padding)?;
+    let tracked = x.track_op() || w.track_op() || bias.is_some_and(|b| b.track_op());
+    let y = if tracked && crate::kernels() == crate::Kernels::R3dp {
+        x.contiguous()?
+            .apply_op2(&w.contiguous()?.reshape((c_out, g.patch()))?, Conv2dOp(g))?
+    } else {
+        x.conv2d(&w.contiguous()?, padding, stride, 1, 1)?
+    };
+    match bias {
+        Some(bias) => y.broadcast_add(&bias.reshape((1, c_out, 1, 1))?),
+        None => Ok(y),
+    }
+}
 
 /// 1-D convolution, PyTorch semantics: `x` `(b, c_in, l)`, `w` `(c_out, c_in, k)`, optional `bias`
 /// `(c_out)`. With a tracked input it runs as im2col + one 2-D gemm, because candle's built-in conv1d
@@ -75,14 +431,116 @@ pub fn conv_transpose1d(
     }
 }
 
-/// Max pool with kernel 3, stride 2, padding 1 (the ResNet stem), on `(b, c, h, w)`. The maximum over
-/// nine shifted strided views; candle's pooling backward errors for kernel ≠ stride.
+impl Window {
+    /// Index in one `(h, w)` plane of the first maximum (row-major, as PyTorch picks it) of the
+    /// window of output `(oy, ox)`; the padding is −∞, so it is never chosen.
+    fn argmax<T: Real>(&self, plane: &[T], oy: usize, ox: usize) -> usize {
+        let (y0, x0) = (oy * self.stride, ox * self.stride);
+        let (mut best, mut at) = (None::<T>, 0);
+        for iy in y0.max(self.pad)..(y0 + self.kh).min(self.h + self.pad) {
+            for ix in x0.max(self.pad)..(x0 + self.kw).min(self.w + self.pad) {
+                let i = (iy - self.pad) * self.w + ix - self.pad;
+                if best.is_none_or(|b| plane[i] > b) {
+                    (best, at) = (Some(plane[i]), i);
+                }
+            }
+        }
+        at
+    }
+
+    fn max_pool<T: Real>(&self, x: &[T]) -> Vec<T> {
+        let (hw, n) = (self.h * self.w, self.positions());
+        let mut y = vec![T::ZERO; x.len() / hw * n];
+        y.par_chunks_mut(n)
+            .zip(x.par_chunks(hw))
+            .for_each(|(y, plane)| {
+                for oy in 0..self.ho {
+                    for ox in 0..self.wo {
+                        y[oy * self.wo + ox] = plane[self.argmax(plane, oy, ox)];
+                    }
+                }
+            });
+        y
+    }
+
+    fn max_pool_grad<T: Real>(&self, x: &[T], dy: &[T]) -> Vec<T> {
+        let (hw, n) = (self.h * self.w, self.positions());
+        let mut dx = vec![T::ZERO; x.len()];
+        dx.par_chunks_mut(hw)
+            .zip(x.par_chunks(hw).zip(dy.par_chunks(n)))
+            .for_each(|(dx, (plane, g))| {
+                for oy in 0..self.ho {
+                    for ox in 0..self.wo {
+                        dx[self.argmax(plane, oy, ox)] += g[oy * self.wo + ox];
+                    }
+                }
+            });
+        dx
+    }
+}
+
+/// Max pool over each `(h, w)` plane; the gradient goes to the first maximum of each window.
+struct MaxPoolOp(Window);
+
+/// `(x, dy)` → `dx` of [`MaxPoolOp`].
+struct MaxPoolGrad(Window);
+
+impl CustomOp1 for MaxPoolOp {
+    fn name(&self) -> &'static str {
+        "r3dp-max-pool2d"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let g = self.0;
+        let d = layout.dims();
+        let out = match storage {
+            CpuStorage::F32(x) => CpuStorage::F32(g.max_pool(slice(x, layout, self.name())?)),
+            CpuStorage::F64(x) => CpuStorage::F64(g.max_pool(slice(x, layout, self.name())?)),
+            other => candle_core::bail!("{}: unsupported dtype {:?}", self.name(), other.dtype()),
+        };
+        Ok((out, Shape::from((d[0], d[1], g.ho, g.wo))))
+    }
+
+    fn bwd(&self, x: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(x.apply_op2_no_bwd(
+            &grad.contiguous()?,
+            &MaxPoolGrad(self.0),
+        )?))
+    }
+}
+
+impl CustomOp2 for MaxPoolGrad {
+    fn name(&self) -> &'static str {
+        "r3dp-max-pool2d-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let g = self.0;
+        let out = float_op2!(self.name(), s1, l1, s2, l2, |x, dy| g.max_pool_grad(x, dy));
+        Ok((out, l1.shape().clone()))
+    }
+}
+
+/// Max pool with kernel 3, stride 2, padding 1 (the ResNet stem), on `(b, c, h, w)`, PyTorch
+/// semantics (−∞ padding). candle's pooling backward errors for kernel ≠ stride; in training this
+/// is one op with a first-maximum backward (the `Candle` kernel set keeps the maximum over nine
+/// shifted strided views the project trained with before).
 pub fn max_pool2d_k3s2p1(x: &Tensor) -> Result<Tensor> {
     if !x.track_op() {
         // Inference: candle's kernel on a −∞-padded input (its backward is wrong, its forward is not).
         return pad_const(&pad_const(x, 2, f64::MIN)?, 3, f64::MIN)?.max_pool2d_with_stride(3, 2);
     }
     let (_, _, h, w) = x.dims4()?;
+    if crate::kernels() == crate::Kernels::R3dp {
+        let g = Window::new((1, h, w), (3, 3), 2, 1)?;
+        return x.contiguous()?.apply_op1(MaxPoolOp(g));
+    }
     let (h_out, w_out) = ((h - 1) / 2 + 1, (w - 1) / 2 + 1);
     let neg = f64::MIN;
     let xp = pad_const(&pad_const(x, 2, neg)?, 3, neg)?.contiguous()?;
@@ -136,6 +594,109 @@ mod tests {
             .unwrap()
             .to_scalar::<f64>()
             .unwrap()
+    }
+
+    /// (h, w, kernel, stride, padding): odd and even sizes, the ResNet stem, its 3×3 stride-2
+    /// convolutions and 1×1 downsamples, and the DPT head's odd patch grids.
+    const CONV2D_CASES: [(usize, usize, usize, usize, usize); 7] = [
+        (8, 8, 3, 1, 1),
+        (7, 6, 3, 2, 1),
+        (9, 16, 3, 2, 1),
+        (9, 15, 3, 2, 1),
+        (11, 19, 7, 2, 3),
+        (5, 4, 1, 2, 0),
+        (6, 7, 2, 2, 0),
+    ];
+
+    #[test]
+    fn conv2d_im2col_matches_builtin_forward() {
+        for (h, w, k, stride, pad) in CONV2D_CASES {
+            let x = t64(1, &[2, 3, h, w]);
+            let wt = t64(2, &[5, 3, k, k]);
+            let b = t64(3, &[5]);
+            let builtin = conv2d(&x, &wt, Some(&b), stride, pad).unwrap();
+            let xv = Var::from_tensor(&x).unwrap();
+            let ours = conv2d(xv.as_tensor(), &wt, Some(&b), stride, pad).unwrap();
+            assert_eq!(builtin.dims(), ours.dims(), "{h}×{w} k{k} s{stride} p{pad}");
+            assert!(
+                max_abs(&builtin, &ours) < 1e-12,
+                "{h}×{w} k{k} s{stride} p{pad}"
+            );
+        }
+    }
+
+    #[test]
+    fn conv2d_gradients_match_finite_differences_at_odd_and_even_sizes() {
+        for (h, w, k, stride, pad) in CONV2D_CASES {
+            let vars = [t64(4, &[2, 3, h, w]), t64(5, &[4, 3, k, k]), t64(6, &[4])]
+                .map(|t| Var::from_tensor(&t).unwrap());
+            let r = check(
+                |t| conv2d(&t[0], &t[1], Some(&t[2]), stride, pad),
+                &vars,
+                24,
+            )
+            .unwrap();
+            assert!(r.max_rel_err < 1e-4, "{h}×{w} k{k} s{stride} p{pad}: {r:?}");
+            // Every input position gets a gradient of the input's own shape.
+            let x = vars[0].as_tensor();
+            let g = conv2d(x, vars[1].as_tensor(), None, stride, pad)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            assert_eq!(g.get(x).unwrap().dims(), x.dims());
+        }
+    }
+
+    /// Where candle's own backward works (both axes of one parity), both kernel sets give the
+    /// same gradients.
+    #[test]
+    fn conv2d_gradients_equal_candles_where_candle_has_them() {
+        for (h, w, k, stride, pad) in [(8, 8, 3, 1, 1), (8, 10, 3, 2, 1), (12, 16, 7, 2, 3)] {
+            let vars = [t64(9, &[2, 3, h, w]), t64(10, &[4, 3, k, k])]
+                .map(|t| Var::from_tensor(&t).unwrap());
+            let r = t64(
+                11,
+                &[
+                    2,
+                    4,
+                    (h + 2 * pad - k) / stride + 1,
+                    (w + 2 * pad - k) / stride + 1,
+                ],
+            );
+            let grads = |kernels| {
+                crate::set_kernels(kernels);
+                let y = conv2d(vars[0].as_tensor(), vars[1].as_tensor(), None, stride, pad);
+                let g = (y.unwrap() * &r)
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+                    .backward()
+                    .unwrap();
+                crate::set_kernels(crate::Kernels::R3dp);
+                vars.clone().map(|v| g.get(&v).unwrap().clone())
+            };
+            let (ours, theirs) = (grads(crate::Kernels::R3dp), grads(crate::Kernels::Candle));
+            for (a, b) in ours.iter().zip(&theirs) {
+                assert!(max_abs(a, b) < 1e-10, "{h}×{w} k{k} s{stride}");
+            }
+        }
+    }
+
+    #[test]
+    fn conv2d_rejects_mismatched_channels_and_tiny_inputs() {
+        let x = t64(7, &[1, 3, 4, 4]);
+        let e = conv2d(&x, &t64(8, &[2, 4, 3, 3]), None, 1, 1).unwrap_err();
+        assert!(
+            e.to_string()
+                .contains("input has 3 channels, kernel expects 4"),
+            "{e}"
+        );
+        let e = conv2d(&x, &t64(8, &[2, 3, 7, 7]), None, 1, 1).unwrap_err();
+        assert!(e.to_string().contains("smaller than the kernel 7×7"), "{e}");
+        let e = conv2d(&x, &t64(8, &[2, 3, 3, 3]), None, 0, 1).unwrap_err();
+        assert!(e.to_string().contains("stride must be at least 1"), "{e}");
     }
 
     #[test]
@@ -195,19 +756,31 @@ mod tests {
 
     #[test]
     fn max_pool_matches_padded_builtin_and_has_gradients() {
-        let x = t64(7, &[2, 3, 7, 6]);
-        let ours = max_pool2d_k3s2p1(Var::from_tensor(&x).unwrap().as_tensor()).unwrap();
-        let padded = pad_const(&pad_const(&x, 2, f64::MIN).unwrap(), 3, f64::MIN).unwrap();
-        let builtin = padded.max_pool2d_with_stride(3, 2).unwrap();
-        assert_eq!(ours.dims(), &[2, 3, 4, 3]);
-        assert_eq!(ours.dims(), builtin.dims());
-        assert!(max_abs(&ours, &builtin) == 0.0);
-        let r = check(
-            |t| max_pool2d_k3s2p1(&t[0]),
-            &[Var::from_tensor(&x).unwrap()],
-            48,
-        )
-        .unwrap();
-        assert!(r.max_rel_err < 1e-4, "{r:?}");
+        for (h, w) in [(7, 6), (8, 8), (5, 9), (4, 3)] {
+            let x = t64(7, &[2, 3, h, w]);
+            let xv = Var::from_tensor(&x).unwrap();
+            let ours = max_pool2d_k3s2p1(xv.as_tensor()).unwrap();
+            let padded = pad_const(&pad_const(&x, 2, f64::MIN).unwrap(), 3, f64::MIN).unwrap();
+            let builtin = padded.max_pool2d_with_stride(3, 2).unwrap();
+            assert_eq!(ours.dims(), &[2, 3, (h - 1) / 2 + 1, (w - 1) / 2 + 1]);
+            assert_eq!(ours.dims(), builtin.dims());
+            assert!(max_abs(&ours, &builtin) == 0.0, "{h}×{w}");
+            let r = check(|t| max_pool2d_k3s2p1(&t[0]), &[xv.clone()], 48).unwrap();
+            assert!(r.max_rel_err < 1e-4, "{h}×{w}: {r:?}");
+            // Without ties the shifted-view version (the `Candle` set) routes the same gradient.
+            let grad = |k| {
+                crate::set_kernels(k);
+                let g = max_pool2d_k3s2p1(xv.as_tensor())
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+                    .backward()
+                    .unwrap();
+                crate::set_kernels(crate::Kernels::R3dp);
+                g.get(&xv).unwrap().clone()
+            };
+            let (a, b) = (grad(crate::Kernels::R3dp), grad(crate::Kernels::Candle));
+            assert_eq!(max_abs(&a, &b), 0.0, "{h}×{w}");
+        }
     }
 }

@@ -65,11 +65,7 @@ impl Conv {
 
 impl Module for Conv {
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let y = x.conv2d(&self.w, self.padding, self.stride, 1, 1)?;
-        match &self.b {
-            Some(b) => y.broadcast_add(&b.reshape((1, (), 1, 1))?),
-            None => Ok(y),
-        }
+        r3dp_nn::conv::conv2d(x, &self.w, self.b.as_ref(), self.stride, self.padding)
     }
 }
 

@@ -492,6 +492,46 @@ mod tests {
         }
     }
 
+    /// The DPT head's stride-2 path starts from the patch grid, so odd grids (9×16 → 5×8 and 9×15
+    /// → 5×8 alike) must train: candle's conv2d backward failed on them.
+    #[test]
+    fn backward_reaches_every_parameter_on_odd_patch_grids() {
+        let cfg = tiny();
+        let vm = VarMap::new();
+        let net = Vggt::new(&cfg, r3dp_nn::seeded_vars(3, &vm, DType::F32, &Device::Cpu)).unwrap();
+        for (gh, gw) in [(9, 16), (9, 15), (3, 5), (4, 4)] {
+            let (h, w) = (gh * 14, gw * 14);
+            let x = Tensor::from_vec(
+                r3dp_nn::init::randn_f32(7, 2 * 3 * h * w),
+                (2, 3, h, w),
+                &Device::Cpu,
+            )
+            .unwrap()
+            .affine(0.2, 0.5)
+            .unwrap();
+            let out = net.forward(&x, &[]).unwrap();
+            assert_eq!(out.depth.dims(), &[2, h, w]);
+            let g = out
+                .depth
+                .sqr()
+                .and_then(|d| d.sum_all()?.backward())
+                .unwrap_or_else(|e| panic!("grid {gh}×{gw}: {e}"));
+            let missing = vm
+                .data()
+                .lock()
+                .unwrap()
+                .iter()
+                .filter(|(_, v)| g.get(v).is_none())
+                .map(|(k, _)| k.clone())
+                .collect::<Vec<_>>();
+            // Only what the depth output does not depend on may lack a gradient.
+            assert!(
+                missing.iter().all(|k| !k.starts_with("depth_head")),
+                "grid {gh}×{gw}: no gradient for {missing:?}"
+            );
+        }
+    }
+
     #[test]
     fn taps_beyond_the_model_are_rejected() {
         let cfg = Config {

@@ -1,0 +1,157 @@
+//! Small CPU helpers the custom ops share: the element types, storage access, and one gemm.
+
+use candle_core::{Layout, Result};
+
+/// The element types the custom ops run in (gradient checks run in f64, training in f32).
+pub(crate) trait Real:
+    Copy + Default + Send + Sync + PartialOrd + std::ops::AddAssign + 'static
+{
+    const ZERO: Self;
+    const ONE: Self;
+    fn f64(self) -> f64;
+    fn from_f64(v: f64) -> Self;
+}
+
+impl Real for f32 {
+    const ZERO: Self = 0.0;
+    const ONE: Self = 1.0;
+    fn f64(self) -> f64 {
+        f64::from(self)
+    }
+    fn from_f64(v: f64) -> Self {
+        v as f32
+    }
+}
+
+impl Real for f64 {
+    const ZERO: Self = 0.0;
+    const ONE: Self = 1.0;
+    fn f64(self) -> f64 {
+        self
+    }
+    fn from_f64(v: f64) -> Self {
+        v
+    }
+}
+
+/// The contiguous part of a storage that `layout` describes, or an error naming the op.
+pub(crate) fn slice<'a, T>(data: &'a [T], layout: &Layout, op: &str) -> Result<&'a [T]> {
+    match layout.contiguous_offsets() {
+        Some((start, end)) => Ok(&data[start..end]),
+        None => candle_core::bail!("{op}: inputs must be contiguous"),
+    }
+}
+
+/// A matrix in a slice: element `(i, j)` at `i · rs + j · cs`.
+#[derive(Clone, Copy)]
+pub(crate) struct Mat<'a, T> {
+    pub data: &'a [T],
+    pub rs: usize,
+    pub cs: usize,
+}
+
+impl<'a, T> Mat<'a, T> {
+    /// Row-major `rows × cols`.
+    pub fn rows(data: &'a [T], cols: usize) -> Self {
+        Self {
+            data,
+            rs: cols,
+            cs: 1,
+        }
+    }
+
+    /// The transpose of a row-major matrix with `cols` columns.
+    pub fn transposed(data: &'a [T], cols: usize) -> Self {
+        Self {
+            data,
+            rs: 1,
+            cs: cols,
+        }
+    }
+
+    fn covers(&self, rows: usize, cols: usize) -> bool {
+        rows == 0 || cols == 0 || (rows - 1) * self.rs + (cols - 1) * self.cs < self.data.len()
+    }
+}
+
+/// `c = a · b` (or `c += a · b` with `accumulate`): `a` is `m × k`, `b` is `k × n`, `c` is a
+/// row-major `m × n`. Single-threaded: the ops parallelise over images instead, which keeps every
+/// gemm's working set per core.
+pub(crate) fn gemm<T: Real>(
+    (m, n, k): (usize, usize, usize),
+    c: &mut [T],
+    accumulate: bool,
+    a: Mat<T>,
+    b: Mat<T>,
+) {
+    assert!(
+        c.len() >= m * n && a.covers(m, k) && b.covers(k, n),
+        "gemm operands smaller than {m}×{k} · {k}×{n}"
+    );
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        if !accumulate {
+            c[..m * n].fill(T::ZERO);
+        }
+        return;
+    }
+    // SAFETY: the assert above bounds every index the kernel touches — element (i, j) of each
+    // operand lies at i·rs + j·cs inside its slice — and `c` is borrowed mutably, so it aliases
+    // neither input.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            c.as_mut_ptr(),
+            1,
+            n as isize,
+            accumulate,
+            a.data.as_ptr(),
+            a.cs as isize,
+            a.rs as isize,
+            b.data.as_ptr(),
+            b.cs as isize,
+            b.rs as isize,
+            T::ONE,
+            T::ONE,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        );
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn gemm_matches_a_direct_product_for_plain_and_transposed_operands() {
+        let (m, n, k) = (3, 5, 4);
+        let a: Vec<f64> = (0..m * k).map(|i| (i as f64 * 0.37).sin()).collect();
+        let b: Vec<f64> = (0..k * n).map(|i| (i as f64 * 0.11).cos()).collect();
+        let want = |i: usize, j: usize| (0..k).map(|t| a[i * k + t] * b[t * n + j]).sum::<f64>();
+        let mut c = vec![0.0; m * n];
+        gemm((m, n, k), &mut c, false, Mat::rows(&a, k), Mat::rows(&b, n));
+        // aᵀ stored as k × m, read transposed, gives the same product.
+        let at: Vec<f64> = (0..k * m).map(|i| a[(i % m) * k + i / m]).collect();
+        let mut c2 = vec![1.0; m * n];
+        gemm(
+            (m, n, k),
+            &mut c2,
+            true,
+            Mat::transposed(&at, m),
+            Mat::rows(&b, n),
+        );
+        for i in 0..m {
+            for j in 0..n {
+                assert!((c[i * n + j] - want(i, j)).abs() < 1e-12);
+                assert!((c2[i * n + j] - 1.0 - want(i, j)).abs() < 1e-12);
+            }
+        }
+    }
+}
