@@ -58,7 +58,6 @@ const RESNET_WIDTH: usize = 16;
 struct Step<'a> {
     vars: Vec<Var>,
     forward: Box<dyn Fn() -> Result<Tensor> + 'a>,
-    samples: usize,
 }
 
 fn randn(seed: u64, shape: &[usize]) -> Result<Tensor> {
@@ -99,7 +98,6 @@ fn resnet_unet(batch: usize) -> Result<Step<'static>> {
     let noisy = ((&actions * 0.8)? + (&noise * 0.6)?)?;
     Ok(Step {
         vars: vm.all_vars(),
-        samples: batch,
         forward: Box::new(move || {
             let pooled = resnet.pooled(&imgs)?.reshape((batch, cond_dim))?;
             let pred = unet.forward(&noisy, &ts, &pooled)?;
@@ -121,7 +119,6 @@ fn tfpnet_step() -> Result<Step<'static>> {
     let imgs = images(8, VIEWS)?;
     Ok(Step {
         vars: vm.all_vars(),
-        samples: 1,
         forward: Box::new(move || Ok(candle_nn::loss::mse(&net.forward(&prev, &imgs)?, &target)?)),
     })
 }
@@ -135,7 +132,6 @@ fn vggt_step() -> Result<Step<'static>> {
     let target = randn(11, &[VIEWS, HEIGHT, WIDTH])?;
     Ok(Step {
         vars: vm.all_vars(),
-        samples: 1,
         forward: Box::new(move || {
             let out = net.forward(&imgs, &[])?;
             Ok(candle_nn::loss::mse(&out.depth, &target)?)
@@ -180,7 +176,6 @@ fn mvff_step() -> Result<Step<'static>> {
     let target = randn(15, &[1, net.embedding_dim(VIEWS)])?;
     Ok(Step {
         vars: vm.all_vars(),
-        samples: 1,
         forward: Box::new(move || {
             let e = net.forward(&tokens, &feat, Some((&prope, &cams)))?;
             Ok(candle_nn::loss::mse(&e, &target)?)

@@ -4,11 +4,299 @@
 //! (inference), and a composition of differentiable ops otherwise: the fused kernels of candle 0.11.1
 //! record no backward op, so gradients would silently stop there.
 
-use candle_core::{D, Module, Result, Tensor};
+use crate::cpu::{Real, slice};
+use candle_core::backend::BackendStorage;
+use candle_core::{
+    CpuStorage, CustomOp1, CustomOp2, CustomOp3, D, Layout, Module, Result, Shape, Tensor,
+};
 use candle_nn::VarBuilder;
+use rayon::prelude::*;
 
 fn tracked(ts: &[Option<&Tensor>]) -> bool {
     ts.iter().flatten().any(|t| t.track_op())
+}
+
+/// Whether the fused training op applies: something is tracked, the `R3dp` kernels are selected,
+/// and the dtype is one the ops run in.
+fn fused(ts: &[Option<&Tensor>]) -> bool {
+    tracked(ts)
+        && crate::kernels() == crate::Kernels::R3dp
+        && ts
+            .iter()
+            .flatten()
+            .all(|t| matches!(t.dtype(), candle_core::DType::F32 | candle_core::DType::F64))
+}
+
+/// Rows per parallel task: whole rows, about four tasks per thread.
+fn rows_per_task(rows: usize) -> usize {
+    rows.div_ceil(4 * rayon::current_num_threads()).max(1)
+}
+
+/// Mean and 1/sqrt(var + eps) of one row (two passes, biased variance).
+fn row_stats<T: Real>(r: &[T], eps: f64) -> (f64, f64) {
+    let n = r.len() as f64;
+    let mean = r.iter().map(|v| v.f64()).sum::<f64>() / n;
+    let var = r.iter().map(|v| (v.f64() - mean).powi(2)).sum::<f64>() / n;
+    (mean, 1.0 / (var + eps).sqrt())
+}
+
+/// Fused LayerNorm over the last axis (`d` wide): `(x, γ, β)` → `y`.
+struct LayerNormOp {
+    d: usize,
+    eps: f64,
+}
+
+/// Its backward: `(x, γ, dy)` → `[dx (rows·d), dγ (d), dβ (d)]`, flat.
+struct LayerNormGrad {
+    d: usize,
+    eps: f64,
+}
+
+macro_rules! float_op3 {
+    ($name:expr, $s1:expr, $l1:expr, $s2:expr, $l2:expr, $s3:expr, $l3:expr, |$a:ident, $b:ident, $c:ident| $body:expr) => {
+        match ($s1, $s2, $s3) {
+            (CpuStorage::F32(a), CpuStorage::F32(b), CpuStorage::F32(c)) => {
+                let ($a, $b, $c) = (
+                    slice(a, $l1, $name)?,
+                    slice(b, $l2, $name)?,
+                    slice(c, $l3, $name)?,
+                );
+                CpuStorage::F32($body)
+            }
+            (CpuStorage::F64(a), CpuStorage::F64(b), CpuStorage::F64(c)) => {
+                let ($a, $b, $c) = (
+                    slice(a, $l1, $name)?,
+                    slice(b, $l2, $name)?,
+                    slice(c, $l3, $name)?,
+                );
+                CpuStorage::F64($body)
+            }
+            (a, b, c) => candle_core::bail!(
+                "{}: unsupported dtypes {:?}, {:?}, {:?} (f32 or f64, all the same)",
+                $name,
+                a.dtype(),
+                b.dtype(),
+                c.dtype()
+            ),
+        }
+    };
+}
+
+fn layer_norm_fwd<T: Real>(x: &[T], w: &[T], b: &[T], d: usize, eps: f64) -> Vec<T> {
+    let mut y = vec![T::ZERO; x.len()];
+    let chunk = rows_per_task(x.len() / d) * d;
+    y.par_chunks_mut(chunk)
+        .zip(x.par_chunks(chunk))
+        .for_each(|(y, x)| {
+            for (yr, xr) in y.chunks_mut(d).zip(x.chunks(d)) {
+                let (mean, rstd) = row_stats(xr, eps);
+                for (((o, &v), &wv), &bv) in yr.iter_mut().zip(xr).zip(w).zip(b) {
+                    *o = T::from_f64((v.f64() - mean) * rstd * wv.f64() + bv.f64());
+                }
+            }
+        });
+    y
+}
+
+fn layer_norm_bwd<T: Real>(x: &[T], w: &[T], dy: &[T], d: usize, eps: f64) -> Vec<T> {
+    let rows = x.len() / d;
+    let chunk = rows_per_task(rows) * d;
+    let mut dx = vec![T::ZERO; x.len()];
+    let partial: Vec<(Vec<f64>, Vec<f64>)> = dx
+        .par_chunks_mut(chunk)
+        .zip(x.par_chunks(chunk).zip(dy.par_chunks(chunk)))
+        .map(|(dx, (x, dy))| {
+            let (mut dw, mut db) = (vec![0.0; d], vec![0.0; d]);
+            for ((dxr, xr), gr) in dx.chunks_mut(d).zip(x.chunks(d)).zip(dy.chunks(d)) {
+                let (mean, rstd) = row_stats(xr, eps);
+                let (mut m1, mut m2) = (0.0, 0.0);
+                for (j, (&v, &g)) in xr.iter().zip(gr).enumerate() {
+                    let (xh, g) = ((v.f64() - mean) * rstd, g.f64());
+                    let gw = g * w[j].f64();
+                    m1 += gw;
+                    m2 += gw * xh;
+                    dw[j] += g * xh;
+                    db[j] += g;
+                }
+                let (m1, m2) = (m1 / d as f64, m2 / d as f64);
+                for (j, (o, &v)) in dxr.iter_mut().zip(xr).enumerate() {
+                    let xh = (v.f64() - mean) * rstd;
+                    *o = T::from_f64(rstd * (gr[j].f64() * w[j].f64() - m1 - xh * m2));
+                }
+            }
+            (dw, db)
+        })
+        .collect();
+    let mut out = dx;
+    let (mut dw, mut db) = (vec![0.0; d], vec![0.0; d]);
+    for (pw, pb) in &partial {
+        for j in 0..d {
+            dw[j] += pw[j];
+            db[j] += pb[j];
+        }
+    }
+    out.extend(dw.into_iter().map(T::from_f64));
+    out.extend(db.into_iter().map(T::from_f64));
+    out
+}
+
+impl CustomOp3 for LayerNormOp {
+    fn name(&self) -> &'static str {
+        "r3dp-layer-norm"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (d, eps) = (self.d, self.eps);
+        let out = float_op3!(self.name(), s1, l1, s2, l2, s3, l3, |x, w, b| {
+            layer_norm_fwd(x, w, b, d, eps)
+        });
+        Ok((out, l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (d, n) = (self.d, x.elem_count());
+        let packed =
+            x.apply_op3_no_bwd(w, &grad.contiguous()?, &LayerNormGrad { d, eps: self.eps })?;
+        Ok((
+            Some(packed.narrow(0, 0, n)?.reshape(x.shape())?),
+            Some(packed.narrow(0, n, d)?),
+            Some(packed.narrow(0, n + d, d)?),
+        ))
+    }
+}
+
+impl CustomOp3 for LayerNormGrad {
+    fn name(&self) -> &'static str {
+        "r3dp-layer-norm-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (d, eps) = (self.d, self.eps);
+        let n = l1.shape().elem_count();
+        let out = float_op3!(self.name(), s1, l1, s2, l2, s3, l3, |x, w, dy| {
+            layer_norm_bwd(x, w, dy, d, eps)
+        });
+        Ok((out, Shape::from(n + 2 * d)))
+    }
+}
+
+/// Softmax over the last axis with the analytic backward `dx = s ⊙ (g − Σ g ⊙ s)`.
+struct SoftmaxOp;
+
+/// Its backward: `(s, g)` → `dx`.
+struct SoftmaxGrad(usize);
+
+impl CustomOp1 for SoftmaxOp {
+    fn name(&self) -> &'static str {
+        "r3dp-softmax"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        fn run<T: Real>(x: &[T], d: usize) -> Vec<T> {
+            let mut y = vec![T::ZERO; x.len()];
+            let chunk = rows_per_task(x.len() / d) * d;
+            y.par_chunks_mut(chunk)
+                .zip(x.par_chunks(chunk))
+                .for_each(|(y, x)| {
+                    for (yr, xr) in y.chunks_mut(d).zip(x.chunks(d)) {
+                        let m = xr.iter().map(|v| v.f64()).fold(f64::NEG_INFINITY, f64::max);
+                        let mut sum = 0.0;
+                        for (o, &v) in yr.iter_mut().zip(xr) {
+                            let e = (v.f64() - m).exp();
+                            sum += e;
+                            *o = T::from_f64(e);
+                        }
+                        for o in yr.iter_mut() {
+                            *o = T::from_f64(o.f64() / sum);
+                        }
+                    }
+                });
+            y
+        }
+        let d = *layout.dims().last().unwrap_or(&1);
+        let out = match storage {
+            CpuStorage::F32(x) => CpuStorage::F32(run(slice(x, layout, self.name())?, d)),
+            CpuStorage::F64(x) => CpuStorage::F64(run(slice(x, layout, self.name())?, d)),
+            other => candle_core::bail!("{}: unsupported dtype {:?}", self.name(), other.dtype()),
+        };
+        Ok((out, layout.shape().clone()))
+    }
+
+    fn bwd(&self, _x: &Tensor, res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let d = res.dim(D::Minus1)?;
+        Ok(Some(
+            res.contiguous()?
+                .apply_op2_no_bwd(&grad.contiguous()?, &SoftmaxGrad(d))?,
+        ))
+    }
+}
+
+impl CustomOp2 for SoftmaxGrad {
+    fn name(&self) -> &'static str {
+        "r3dp-softmax-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        fn run<T: Real>(s: &[T], g: &[T], d: usize) -> Vec<T> {
+            let mut dx = vec![T::ZERO; s.len()];
+            let chunk = rows_per_task(s.len() / d) * d;
+            dx.par_chunks_mut(chunk)
+                .zip(s.par_chunks(chunk).zip(g.par_chunks(chunk)))
+                .for_each(|(dx, (s, g))| {
+                    for ((o, sr), gr) in dx.chunks_mut(d).zip(s.chunks(d)).zip(g.chunks(d)) {
+                        let dot: f64 = sr.iter().zip(gr).map(|(a, b)| a.f64() * b.f64()).sum();
+                        for ((o, &sv), &gv) in o.iter_mut().zip(sr).zip(gr) {
+                            *o = T::from_f64(sv.f64() * (gv.f64() - dot));
+                        }
+                    }
+                });
+            dx
+        }
+        let d = self.0;
+        let out = match (s1, s2) {
+            (CpuStorage::F32(a), CpuStorage::F32(b)) => CpuStorage::F32(run(
+                slice(a, l1, self.name())?,
+                slice(b, l2, self.name())?,
+                d,
+            )),
+            (CpuStorage::F64(a), CpuStorage::F64(b)) => CpuStorage::F64(run(
+                slice(a, l1, self.name())?,
+                slice(b, l2, self.name())?,
+                d,
+            )),
+            (a, _) => candle_core::bail!("{}: unsupported dtype {:?}", self.name(), a.dtype()),
+        };
+        Ok((out, l1.shape().clone()))
+    }
 }
 
 /// LayerNorm over the last dimension, `(x − mean) / sqrt(var + eps) · weight + bias`.
@@ -19,6 +307,22 @@ pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>, eps: f64) 
         && !tracked(&[Some(x), Some(weight), Some(b)])
     {
         return candle_nn::ops::layer_norm(&x.contiguous()?, weight, b, eps as f32);
+    }
+    if fused(&[Some(x), Some(weight), bias]) {
+        let d = x.dim(D::Minus1)?;
+        let zeros;
+        let b = match bias {
+            Some(b) => b,
+            None => {
+                zeros = weight.zeros_like()?;
+                &zeros
+            }
+        };
+        return x.contiguous()?.apply_op3(
+            &weight.contiguous()?,
+            &b.contiguous()?,
+            LayerNormOp { d, eps },
+        );
     }
     let mean = x.mean_keepdim(D::Minus1)?;
     let xc = x.broadcast_sub(&mean)?;
@@ -34,7 +338,9 @@ pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>, eps: f64) 
 
 /// Softmax over the last dimension.
 pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
-    if x.track_op() {
+    if fused(&[Some(x)]) {
+        x.contiguous()?.apply_op1(SoftmaxOp)
+    } else if x.track_op() {
         candle_nn::ops::softmax(x, D::Minus1)
     } else {
         candle_nn::ops::softmax_last_dim(x)
@@ -112,6 +418,74 @@ mod tests {
             24,
         )
         .unwrap();
+        assert!(r.max_rel_err < 1e-4, "{r:?}");
+    }
+
+    /// The fused training ops against the compositions they replace (the `Candle` kernel set), at
+    /// odd and even widths, with and without a bias: same outputs and same gradients.
+    #[test]
+    fn fused_layer_norm_and_softmax_match_the_compositions_at_odd_and_even_sizes() {
+        for shape in [[2usize, 3, 8], [3, 5, 7], [1, 1, 33]] {
+            let d = shape[2];
+            let (x, w, b) = (var(7, &shape), var(8, &[d]), var(9, &[d]));
+            let r = crate::gradcheck::randn_f64(10, &shape);
+            let run = |k, bias: bool| {
+                crate::set_kernels(k);
+                let ln = layer_norm(
+                    x.as_tensor(),
+                    w.as_tensor(),
+                    bias.then(|| b.as_tensor()),
+                    1e-5,
+                )
+                .unwrap();
+                let sm = softmax_last_dim(x.as_tensor()).unwrap();
+                let g = ((&ln * &r).unwrap().sum_all().unwrap()
+                    + (&sm * &r).unwrap().sum_all().unwrap())
+                .unwrap()
+                .backward()
+                .unwrap();
+                crate::set_kernels(crate::Kernels::R3dp);
+                let mut ts = vec![
+                    ln,
+                    sm,
+                    g.get(&x).unwrap().clone(),
+                    g.get(&w).unwrap().clone(),
+                ];
+                if bias {
+                    ts.push(g.get(&b).unwrap().clone());
+                }
+                ts
+            };
+            for bias in [true, false] {
+                let (ours, theirs) = (
+                    run(crate::Kernels::R3dp, bias),
+                    run(crate::Kernels::Candle, bias),
+                );
+                for (i, (a, b)) in ours.iter().zip(&theirs).enumerate() {
+                    let d = (a - b)
+                        .unwrap()
+                        .abs()
+                        .unwrap()
+                        .max_all()
+                        .unwrap()
+                        .to_scalar::<f64>()
+                        .unwrap();
+                    assert!(
+                        d < 1e-10,
+                        "{shape:?} bias {bias}: output {i} differs by {d}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn softmax_and_unbiased_layer_norm_gradients_match_finite_differences() {
+        let x = var(11, &[3, 4, 9]);
+        let r = check(|t| softmax_last_dim(&t[0]), std::slice::from_ref(&x), 36).unwrap();
+        assert!(r.max_rel_err < 1e-4, "{r:?}");
+        let w = var(12, &[9]);
+        let r = check(|t| layer_norm(&t[0], &t[1], None, 1e-5), &[x, w], 36).unwrap();
         assert!(r.max_rel_err < 1e-4, "{r:?}");
     }
 
