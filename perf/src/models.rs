@@ -89,6 +89,32 @@ fn time(
     Ok(())
 }
 
+/// Two cameras 0.4 m apart looking along +z, focal length 0.9 × the image width: the geometry
+/// the benchmarks give MVFF's PRoPE.
+pub(crate) fn two_cameras(width: usize, height: usize) -> Result<Cameras> {
+    let (w, h) = (width as f64, height as f64);
+    let cam = |tx: f64| Camera {
+        k: [
+            [0.9 * w, 0.0, w / 2.0],
+            [0.0, 0.9 * w, h / 2.0],
+            [0.0, 0.0, 1.0],
+        ],
+        t_cw: [
+            [1.0, 0.0, 0.0, tx],
+            [0.0, 1.0, 0.0, 0.0],
+            [0.0, 0.0, 1.0, 1.0],
+            [0.0, 0.0, 0.0, 1.0],
+        ],
+    };
+    Ok(Cameras::new(
+        &[vec![cam(0.0), cam(0.4)]],
+        width,
+        height,
+        DType::F32,
+        &Device::Cpu,
+    )?)
+}
+
 fn run_preset(p: &Preset, iters: usize, h: &mut Histograms) -> Result<()> {
     let dev = Device::Cpu;
     let vb = r3dp_nn::seeded_var_builder(0, DType::F32, &dev);
@@ -124,26 +150,7 @@ fn run_preset(p: &Preset, iters: usize, h: &mut Histograms) -> Result<()> {
     )?;
     let (rh, rw) = ResNet18Gn::grid(p.height, p.width);
     let prope = Prope::new(p.mvff_dim / p.mvff_heads, rw, rh, DType::F32, &dev)?;
-    let cam = |tx: f64| Camera {
-        k: [
-            [0.9 * p.width as f64, 0.0, p.width as f64 / 2.0],
-            [0.0, 0.9 * p.width as f64, p.height as f64 / 2.0],
-            [0.0, 0.0, 1.0],
-        ],
-        t_cw: [
-            [1.0, 0.0, 0.0, tx],
-            [0.0, 1.0, 0.0, 0.0],
-            [0.0, 0.0, 1.0, 1.0],
-            [0.0, 0.0, 0.0, 1.0],
-        ],
-    };
-    let cams = Cameras::new(
-        &[vec![cam(0.0), cam(0.4)]],
-        p.width,
-        p.height,
-        DType::F32,
-        &dev,
-    )?;
+    let cams = two_cameras(p.width, p.height)?;
     let proprio = Tensor::zeros((1, PROPRIO_DIM), DType::F32, &dev)?;
 
     let name = p.name;

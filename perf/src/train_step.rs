@@ -47,6 +47,9 @@ pub struct Args {
     worker: Option<PathBuf>,
 }
 
+/// Single numbers a worker reports beside its histograms (matmul rate, parameter counts).
+type Facts = std::collections::BTreeMap<String, f64>;
+
 const VIEWS: usize = 2;
 const HEIGHT: usize = 126;
 const WIDTH: usize = 224;
@@ -141,7 +144,7 @@ fn vggt_step() -> Result<Step<'static>> {
 
 /// MVFF with PRoPE (dim 64, 2 heads) on one 2-view frame's ResNet tokens and 3-D features.
 fn mvff_step() -> Result<Step<'static>> {
-    use r3dp_models::prope::{Camera, Cameras, Prope};
+    use r3dp_models::prope::Prope;
     let vm = VarMap::new();
     let vb = r3dp_nn::seeded_vars(12, &vm, DType::F32, &Device::Cpu);
     let (rh, rw) = ResNet18Gn::grid(HEIGHT, WIDTH);
@@ -156,20 +159,7 @@ fn mvff_step() -> Result<Step<'static>> {
     let net = mvff::Mvff::new(&cfg, vb)?;
     let dev = Device::Cpu;
     let prope = Prope::new(cfg.dim / cfg.num_heads, rw, rh, DType::F32, &dev)?;
-    let cam = |tx: f64| Camera {
-        k: [
-            [0.9 * WIDTH as f64, 0.0, WIDTH as f64 / 2.0],
-            [0.0, 0.9 * WIDTH as f64, HEIGHT as f64 / 2.0],
-            [0.0, 0.0, 1.0],
-        ],
-        t_cw: [
-            [1.0, 0.0, 0.0, tx],
-            [0.0, 1.0, 0.0, 0.0],
-            [0.0, 0.0, 1.0, 1.0],
-            [0.0, 0.0, 0.0, 1.0],
-        ],
-    };
-    let cams = Cameras::new(&[vec![cam(0.0), cam(0.4)]], WIDTH, HEIGHT, DType::F32, &dev)?;
+    let cams = crate::models::two_cameras(WIDTH, HEIGHT)?;
     let tokens = randn(13, &[VIEWS, rh * rw, cfg.feat2d_dim])?;
     let n = (HEIGHT / 14) * (WIDTH / 14);
     let feat = randn(14, &[4, VIEWS, n, 256])?;
@@ -315,7 +305,13 @@ fn measure_layer(h: &mut Histograms, name: &str, l: &Layer, iters: usize) -> Res
 }
 
 /// Times forward, backward and the AdamW update of `step`, `iters` times after one warm-up.
-fn measure(h: &mut Histograms, name: &str, step: &Step, iters: usize) -> Result<()> {
+fn measure(
+    h: &mut Histograms,
+    facts: &mut Facts,
+    name: &str,
+    step: &Step,
+    iters: usize,
+) -> Result<()> {
     let mut opt = AdamW::new(step.vars.clone(), ParamsAdamW::default())?;
     for i in 0..=iters {
         let t0 = Instant::now();
@@ -329,6 +325,8 @@ fn measure(h: &mut Histograms, name: &str, step: &Step, iters: usize) -> Result<
         if i == 0 {
             let missing = step.vars.iter().filter(|v| grads.get(v).is_none()).count();
             ensure!(missing == 0, "{name}: {missing} vars received no gradient");
+            let params: usize = step.vars.iter().map(|v| v.elem_count()).sum();
+            facts.insert(format!("{name}: parameters"), params as f64);
             continue;
         }
         h.record(&format!("{name}: forward"), t1 - t0);
@@ -352,7 +350,8 @@ fn worker(a: &Args, out: &Path) -> Result<()> {
         ("VGGT cpu-small + DPT", Box::new(vggt_step)),
         ("MVFF", Box::new(mvff_step)),
     ];
-    h.record_count("matmul 1024³ GFLOP/s", matmul_gflops()?.round() as u64);
+    let mut facts = Facts::new();
+    facts.insert("matmul 1024³ GFLOP/s".into(), matmul_gflops()?);
     for (case, build) in &cases {
         if a.only.as_ref().is_some_and(|o| !case.contains(o.as_str())) {
             continue;
@@ -360,7 +359,7 @@ fn worker(a: &Args, out: &Path) -> Result<()> {
         for kernels in [Kernels::Candle, Kernels::R3dp] {
             r3dp_nn::set_kernels(kernels);
             let name = format!("{} {case}", kernels.name());
-            if let Err(e) = build().and_then(|s| measure(&mut h, &name, &s, a.iters)) {
+            if let Err(e) = build().and_then(|s| measure(&mut h, &mut facts, &name, &s, a.iters)) {
                 errors.push(format!("{name}: {e:#}"));
             }
         }
@@ -377,7 +376,7 @@ fn worker(a: &Args, out: &Path) -> Result<()> {
         }
     }
     r3dp_nn::set_kernels(Kernels::R3dp);
-    let text = serde_json::to_string(&(h.to_json(), errors))?;
+    let text = serde_json::to_string(&(h.to_json(), errors, facts))?;
     write_atomic(out, text.as_bytes())?;
     Ok(())
 }
@@ -393,7 +392,7 @@ fn fmt_s(v: Option<f64>) -> String {
 }
 
 /// PyTorch's p50 forward / backward / step for the ResNet + UNet case, by its own script.
-fn pytorch(a: &Args, threads: usize) -> Result<(f64, f64, f64, String)> {
+fn pytorch(a: &Args, threads: usize) -> Result<(f64, f64, f64, String, u64)> {
     let script = Path::new("perf/pytorch/train_step.py");
     let out = std::process::Command::new(&a.python)
         .arg(script)
@@ -425,6 +424,7 @@ fn pytorch(a: &Args, threads: usize) -> Result<(f64, f64, f64, String)> {
         get("backward_s")?,
         get("step_s")?,
         v["torch"].as_str().unwrap_or("?").to_string(),
+        v["parameters"].as_u64().unwrap_or(0),
     ))
 }
 
@@ -462,6 +462,7 @@ pub fn run(a: Args) -> Result<()> {
     );
     let mut all = Histograms::new();
     let mut errors = Vec::new();
+    let mut facts = Facts::new();
     for &t in &a.threads {
         let tmp = a.out.join(format!(".train-step-{t}.json"));
         std::fs::create_dir_all(&a.out)?;
@@ -483,7 +484,8 @@ pub fn run(a: Args) -> Result<()> {
         }
         let text = std::fs::read_to_string(&tmp)?;
         std::fs::remove_file(&tmp)?;
-        let (json, errs): (String, Vec<String>) = serde_json::from_str(&text)?;
+        let (json, errs, f): (String, Vec<String>, Facts) = serde_json::from_str(&text)?;
+        facts.extend(f.into_iter().map(|(k, v)| (format!("{t}t {k}"), v)));
         all.merge_prefixed(&format!("{t}t "), &Histograms::from_json(&json)?)?;
         errors.extend(errs.into_iter().map(|e| format!("{t} thread(s): {e}")));
     }
@@ -495,10 +497,7 @@ pub fn run(a: Args) -> Result<()> {
          |---|---|---|---|---|---|---|---|---|---|---|---|"
     );
     for &t in &a.threads {
-        let mm = s
-            .iter()
-            .find(|x| x.stage == format!("{t}t matmul 1024³ GFLOP/s"))
-            .map(|x| x.p50_ns);
+        let mm = facts.get(&format!("{t}t matmul 1024³ GFLOP/s"));
         for (case, samples) in [
             ("ResNet-18-GN + UNet1D", a.batch),
             ("TFPNet", 1),
@@ -529,7 +528,7 @@ pub fn run(a: Args) -> Result<()> {
                     step,
                     samples as f64 / step,
                     before.map_or("-".into(), |b| format!("{:.2}×", b / step)),
-                    mm.map_or("-".into(), |m| m.to_string()),
+                    mm.map_or("-".into(), |m| format!("{m:.0}")),
                 );
             }
         }
@@ -570,16 +569,19 @@ pub fn run(a: Args) -> Result<()> {
         let _ = writeln!(
             report,
             "\n## PyTorch eager, same ResNet-18-GN + UNet1D step (`perf/pytorch/train_step.py`)\n\n\
-             | threads | torch | forward | backward | step | ours / PyTorch forward | ours / PyTorch backward | ours / PyTorch step |\n\
-             |---|---|---|---|---|---|---|---|"
+             | threads | torch | parameters (ours / PyTorch) | forward | backward | step | ours / PyTorch forward | ours / PyTorch backward | ours / PyTorch step |\n\
+             |---|---|---|---|---|---|---|---|---|"
         );
         for &t in &a.threads {
-            let (pf, pb, ps, ver) = pytorch(&a, t)?;
+            let (pf, pb, ps, ver, pp) = pytorch(&a, t)?;
+            let ours_params = facts
+                .get(&format!("{t}t r3dp ResNet-18-GN + UNet1D: parameters"))
+                .map_or("-".into(), |p| format!("{p:.0}"));
             let ours = |ph: &str| p50_s(&s, &format!("{t}t r3dp ResNet-18-GN + UNet1D: {ph}"));
             let ratio = |o: Option<f64>, p: f64| o.map_or("-".into(), |o| format!("{:.2}", o / p));
             let _ = writeln!(
                 report,
-                "| {t} | {ver} | {pf:.3} | {pb:.3} | {ps:.3} | {} | {} | {} |",
+                "| {t} | {ver} | {ours_params} / {pp} | {pf:.3} | {pb:.3} | {ps:.3} | {} | {} | {} |",
                 ratio(ours("forward"), pf),
                 ratio(ours("backward"), pb),
                 ratio(ours("step"), ps),

@@ -245,7 +245,8 @@ impl Mlp {
 
 impl Module for Mlp {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.fc2.forward(&self.fc1.forward(x)?.gelu_erf()?)
+        self.fc2
+            .forward(&r3dp_nn::ops::gelu_erf(&self.fc1.forward(x)?)?)
     }
 }
 

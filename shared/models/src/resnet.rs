@@ -18,6 +18,7 @@ use candle_nn::{Init, VarBuilder};
 use r3dp_nn::conv::conv2d;
 use r3dp_nn::conv::max_pool2d_k3s2p1;
 use r3dp_nn::norm::GroupNorm;
+use r3dp_nn::ops::relu;
 
 /// How images in [0, 1] are normalised before the stem.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Deserialize)]
@@ -81,16 +82,17 @@ impl BasicBlock {
 
 impl Module for BasicBlock {
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let h = self
-            .bn1
-            .forward(&conv2d(x, &self.conv1, None, self.stride, 1)?)?
-            .relu()?;
+        let h = relu(
+            &self
+                .bn1
+                .forward(&conv2d(x, &self.conv1, None, self.stride, 1)?)?,
+        )?;
         let h = self.bn2.forward(&conv2d(&h, &self.conv2, None, 1, 1)?)?;
         let identity = match &self.downsample {
             Some((w, norm)) => norm.forward(&conv2d(x, w, None, self.stride, 0)?)?,
             None => x.clone(),
         };
-        (h + identity)?.relu()
+        relu(&(h + identity)?)
     }
 }
 
@@ -185,10 +187,7 @@ impl ResNet18Gn {
             .to_dtype(dt)?
             .reshape((1, 3, 1, 1))?;
         let x = x.broadcast_sub(&mean)?.broadcast_div(&std)?;
-        let x = self
-            .bn1
-            .forward(&conv2d(&x, &self.conv1, None, 2, 3)?)?
-            .relu()?;
+        let x = relu(&self.bn1.forward(&conv2d(&x, &self.conv1, None, 2, 3)?)?)?;
         let mut x = max_pool2d_k3s2p1(&x)?;
         for b in &self.layers {
             x = b.forward(&x)?;

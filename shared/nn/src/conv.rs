@@ -1,7 +1,6 @@
 //! Convolutions and pooling whose gradients candle 0.11.1 gets wrong, lacks, or computes slowly.
 
-use crate::cpu::{Mat, Real, gemm, slice};
-use candle_core::backend::BackendStorage;
+use crate::cpu::{Mat, Real, float_op, gemm};
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, D, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
@@ -153,27 +152,6 @@ struct Conv2dGradWeight(Window);
 /// `(dy, w)` → `dx (b, c, h, w)`: per image `col2im(wᵀ · dy_b)`.
 struct Conv2dGradInput(Window);
 
-macro_rules! float_op2 {
-    ($name:expr, $s1:expr, $l1:expr, $s2:expr, $l2:expr, |$a:ident, $b:ident| $body:expr) => {
-        match ($s1, $s2) {
-            (CpuStorage::F32(a), CpuStorage::F32(b)) => {
-                let ($a, $b) = (slice(a, $l1, $name)?, slice(b, $l2, $name)?);
-                CpuStorage::F32($body)
-            }
-            (CpuStorage::F64(a), CpuStorage::F64(b)) => {
-                let ($a, $b) = (slice(a, $l1, $name)?, slice(b, $l2, $name)?);
-                CpuStorage::F64($body)
-            }
-            (a, b) => candle_core::bail!(
-                "{}: unsupported dtypes {:?} and {:?} (f32 or f64, both the same)",
-                $name,
-                a.dtype(),
-                b.dtype()
-            ),
-        }
-    };
-}
-
 impl Window {
     fn forward<T: Real>(&self, x: &[T], w: &[T], c_out: usize) -> Vec<T> {
         let (n, k, img) = (self.positions(), self.patch(), self.c * self.h * self.w);
@@ -256,7 +234,11 @@ impl CustomOp2 for Conv2dOp {
     ) -> Result<(CpuStorage, Shape)> {
         let g = self.0;
         let (b, c_out) = (l1.dims()[0], l2.dims()[0]);
-        let out = float_op2!(self.name(), s1, l1, s2, l2, |x, w| g.forward(x, w, c_out));
+        let out = float_op!(
+            self.name(),
+            [(s1, l1, x), (s2, l2, w)],
+            g.forward(x, w, c_out)
+        );
         Ok((out, Shape::from((b, c_out, g.ho, g.wo))))
     }
 
@@ -297,8 +279,11 @@ impl CustomOp2 for Conv2dGradWeight {
     ) -> Result<(CpuStorage, Shape)> {
         let g = self.0;
         let c_out = l2.dims()[1];
-        let out = float_op2!(self.name(), s1, l1, s2, l2, |x, dy| g
-            .grad_weight(x, dy, c_out));
+        let out = float_op!(
+            self.name(),
+            [(s1, l1, x), (s2, l2, dy)],
+            g.grad_weight(x, dy, c_out)
+        );
         Ok((out, Shape::from((c_out, g.patch()))))
     }
 }
@@ -317,8 +302,11 @@ impl CustomOp2 for Conv2dGradInput {
     ) -> Result<(CpuStorage, Shape)> {
         let g = self.0;
         let (b, c_out) = (l1.dims()[0], l1.dims()[1]);
-        let out = float_op2!(self.name(), s1, l1, s2, l2, |dy, w| g
-            .grad_input(dy, w, c_out));
+        let out = float_op!(
+            self.name(),
+            [(s1, l1, dy), (s2, l2, w)],
+            g.grad_input(dy, w, c_out)
+        );
         Ok((out, Shape::from((b, g.c, g.h, g.w))))
     }
 }
@@ -493,11 +481,7 @@ impl CustomOp1 for MaxPoolOp {
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
         let g = self.0;
         let d = layout.dims();
-        let out = match storage {
-            CpuStorage::F32(x) => CpuStorage::F32(g.max_pool(slice(x, layout, self.name())?)),
-            CpuStorage::F64(x) => CpuStorage::F64(g.max_pool(slice(x, layout, self.name())?)),
-            other => candle_core::bail!("{}: unsupported dtype {:?}", self.name(), other.dtype()),
-        };
+        let out = float_op!(self.name(), [(storage, layout, x)], g.max_pool(x));
         Ok((out, Shape::from((d[0], d[1], g.ho, g.wo))))
     }
 
@@ -522,7 +506,11 @@ impl CustomOp2 for MaxPoolGrad {
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         let g = self.0;
-        let out = float_op2!(self.name(), s1, l1, s2, l2, |x, dy| g.max_pool_grad(x, dy));
+        let out = float_op!(
+            self.name(),
+            [(s1, l1, x), (s2, l2, dy)],
+            g.max_pool_grad(x, dy)
+        );
         Ok((out, l1.shape().clone()))
     }
 }
@@ -586,14 +574,7 @@ mod tests {
     }
 
     fn max_abs(a: &Tensor, b: &Tensor) -> f64 {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f64>()
-            .unwrap()
+        crate::gradcheck::max_abs_diff(a, b).unwrap()
     }
 
     /// (h, w, kernel, stride, padding): odd and even sizes, the ResNet stem, its 3×3 stride-2

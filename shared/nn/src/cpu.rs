@@ -4,12 +4,22 @@ use candle_core::{Layout, Result};
 
 /// The element types the custom ops run in (gradient checks run in f64, training in f32).
 pub(crate) trait Real:
-    Copy + Default + Send + Sync + PartialOrd + std::ops::AddAssign + 'static
+    Copy
+    + Default
+    + Send
+    + Sync
+    + PartialOrd
+    + std::ops::AddAssign
+    + std::ops::Add<Output = Self>
+    + std::ops::Mul<Output = Self>
+    + 'static
 {
     const ZERO: Self;
     const ONE: Self;
     fn f64(self) -> f64;
     fn from_f64(v: f64) -> Self;
+    /// candle's own erf for this type, so fused forwards match its kernels bit for bit.
+    fn erf(self) -> Self;
 }
 
 impl Real for f32 {
@@ -20,6 +30,9 @@ impl Real for f32 {
     }
     fn from_f64(v: f64) -> Self {
         v as f32
+    }
+    fn erf(self) -> Self {
+        candle_core::cpu::erf::erf_f32(self)
     }
 }
 
@@ -32,6 +45,9 @@ impl Real for f64 {
     fn from_f64(v: f64) -> Self {
         v
     }
+    fn erf(self) -> Self {
+        candle_core::cpu::erf::erf_f64(self)
+    }
 }
 
 /// The contiguous part of a storage that `layout` describes, or an error naming the op.
@@ -41,6 +57,31 @@ pub(crate) fn slice<'a, T>(data: &'a [T], layout: &Layout, op: &str) -> Result<&
         None => candle_core::bail!("{op}: inputs must be contiguous"),
     }
 }
+
+/// Runs `$body` on the f32 or f64 slices of one to three storages (all of one dtype), wrapping the
+/// result back into a storage; any other dtype is an error naming the op.
+macro_rules! float_op {
+    ($name:expr, [$(($s:expr, $l:expr, $a:ident)),+], $body:expr) => {{
+        use candle_core::CpuStorage as S;
+        #[allow(unused_parens)]
+        match ($($s),+) {
+            ($(S::F32($a)),+) => {
+                $(let $a = $crate::cpu::slice($a, $l, $name)?;)+
+                S::F32($body)
+            }
+            ($(S::F64($a)),+) => {
+                $(let $a = $crate::cpu::slice($a, $l, $name)?;)+
+                S::F64($body)
+            }
+            _ => candle_core::bail!(
+                "{}: unsupported dtypes {:?} (f32 or f64, all the same)",
+                $name,
+                [$(candle_core::backend::BackendStorage::dtype($s)),+]
+            ),
+        }
+    }};
+}
+pub(crate) use float_op;
 
 /// A matrix in a slice: element `(i, j)` at `i · rs + j · cs`.
 #[derive(Clone, Copy)]

@@ -12,6 +12,11 @@ use rand_chacha::ChaCha8Rng;
 /// Step of the central difference.
 const EPS: f64 = 1e-6;
 
+/// Largest absolute elementwise difference of two f64 tensors of one shape (test comparisons).
+pub fn max_abs_diff(a: &Tensor, b: &Tensor) -> Result<f64> {
+    (a - b)?.abs()?.max_all()?.to_scalar::<f64>()
+}
+
 /// Outcome of a gradient check.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Report {

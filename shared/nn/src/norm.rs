@@ -9,8 +9,7 @@
 //!
 //! means taken over each group's `C/G · S` elements, as in PyTorch's `native_group_norm_backward`.
 
-use crate::cpu::{Real, slice};
-use candle_core::backend::BackendStorage;
+use crate::cpu::{Real, float_op};
 use candle_core::{CpuStorage, CustomOp3, Layout, Module, Result, Shape, Tensor};
 use candle_nn::VarBuilder;
 use rayon::prelude::*;
@@ -102,36 +101,6 @@ struct GroupNormOp(Dims);
 /// The backward: `(x, γ, dy)` → per image `[dx, dγ terms, dβ terms]`, `(b, c·s + 2c)`.
 struct GroupNormGrad(Dims);
 
-macro_rules! dispatch {
-    ($op:expr, $s1:expr, $l1:expr, $s2:expr, $l2:expr, $s3:expr, $l3:expr, |$a:ident, $b:ident, $c:ident| $body:expr) => {
-        match ($s1, $s2, $s3) {
-            (CpuStorage::F32(a), CpuStorage::F32(b), CpuStorage::F32(c)) => {
-                let ($a, $b, $c) = (
-                    slice(a, $l1, $op)?,
-                    slice(b, $l2, $op)?,
-                    slice(c, $l3, $op)?,
-                );
-                CpuStorage::F32($body)
-            }
-            (CpuStorage::F64(a), CpuStorage::F64(b), CpuStorage::F64(c)) => {
-                let ($a, $b, $c) = (
-                    slice(a, $l1, $op)?,
-                    slice(b, $l2, $op)?,
-                    slice(c, $l3, $op)?,
-                );
-                CpuStorage::F64($body)
-            }
-            (a, b, c) => candle_core::bail!(
-                "{}: unsupported dtypes {:?}, {:?}, {:?} (f32 or f64, all the same)",
-                $op,
-                a.dtype(),
-                b.dtype(),
-                c.dtype()
-            ),
-        }
-    };
-}
-
 impl CustomOp3 for GroupNormOp {
     fn name(&self) -> &'static str {
         "r3dp-group-norm"
@@ -148,7 +117,7 @@ impl CustomOp3 for GroupNormOp {
     ) -> Result<(CpuStorage, Shape)> {
         let d = self.0;
         let cs = d.c * d.s;
-        let out = dispatch!(self.name(), s1, l1, s2, l2, s3, l3, |x, w, b| {
+        let out = float_op!(self.name(), [(s1, l1, x), (s2, l2, w), (s3, l3, b)], {
             let mut y = vec![Default::default(); x.len()];
             y.par_chunks_mut(cs)
                 .zip(x.par_chunks(cs))
@@ -195,7 +164,7 @@ impl CustomOp3 for GroupNormGrad {
         let d = self.0;
         let cs = d.c * d.s;
         let bsz = l1.dims()[0];
-        let out = dispatch!(self.name(), s1, l1, s2, l2, s3, l3, |x, w, dy| {
+        let out = float_op!(self.name(), [(s1, l1, x), (s2, l2, w), (s3, l3, dy)], {
             let mut out = vec![Default::default(); bsz * (cs + 2 * d.c)];
             out.par_chunks_mut(cs + 2 * d.c)
                 .zip(x.par_chunks(cs).zip(dy.par_chunks(cs)))
@@ -296,14 +265,7 @@ mod tests {
     use candle_core::Var;
 
     fn max_abs(a: &Tensor, b: &Tensor) -> f64 {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f64>()
-            .unwrap()
+        crate::gradcheck::max_abs_diff(a, b).unwrap()
     }
 
     /// The candle-nn layer this one replaces, on the same parameters.

@@ -4,8 +4,7 @@
 //! (inference), and a composition of differentiable ops otherwise: the fused kernels of candle 0.11.1
 //! record no backward op, so gradients would silently stop there.
 
-use crate::cpu::{Real, slice};
-use candle_core::backend::BackendStorage;
+use crate::cpu::{Real, float_op};
 use candle_core::{
     CpuStorage, CustomOp1, CustomOp2, CustomOp3, D, Layout, Module, Result, Shape, Tensor,
 };
@@ -50,36 +49,6 @@ struct LayerNormOp {
 struct LayerNormGrad {
     d: usize,
     eps: f64,
-}
-
-macro_rules! float_op3 {
-    ($name:expr, $s1:expr, $l1:expr, $s2:expr, $l2:expr, $s3:expr, $l3:expr, |$a:ident, $b:ident, $c:ident| $body:expr) => {
-        match ($s1, $s2, $s3) {
-            (CpuStorage::F32(a), CpuStorage::F32(b), CpuStorage::F32(c)) => {
-                let ($a, $b, $c) = (
-                    slice(a, $l1, $name)?,
-                    slice(b, $l2, $name)?,
-                    slice(c, $l3, $name)?,
-                );
-                CpuStorage::F32($body)
-            }
-            (CpuStorage::F64(a), CpuStorage::F64(b), CpuStorage::F64(c)) => {
-                let ($a, $b, $c) = (
-                    slice(a, $l1, $name)?,
-                    slice(b, $l2, $name)?,
-                    slice(c, $l3, $name)?,
-                );
-                CpuStorage::F64($body)
-            }
-            (a, b, c) => candle_core::bail!(
-                "{}: unsupported dtypes {:?}, {:?}, {:?} (f32 or f64, all the same)",
-                $name,
-                a.dtype(),
-                b.dtype(),
-                c.dtype()
-            ),
-        }
-    };
 }
 
 fn layer_norm_fwd<T: Real>(x: &[T], w: &[T], b: &[T], d: usize, eps: f64) -> Vec<T> {
@@ -155,7 +124,7 @@ impl CustomOp3 for LayerNormOp {
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         let (d, eps) = (self.d, self.eps);
-        let out = float_op3!(self.name(), s1, l1, s2, l2, s3, l3, |x, w, b| {
+        let out = float_op!(self.name(), [(s1, l1, x), (s2, l2, w), (s3, l3, b)], {
             layer_norm_fwd(x, w, b, d, eps)
         });
         Ok((out, l1.shape().clone()))
@@ -196,10 +165,162 @@ impl CustomOp3 for LayerNormGrad {
     ) -> Result<(CpuStorage, Shape)> {
         let (d, eps) = (self.d, self.eps);
         let n = l1.shape().elem_count();
-        let out = float_op3!(self.name(), s1, l1, s2, l2, s3, l3, |x, w, dy| {
+        let out = float_op!(self.name(), [(s1, l1, x), (s2, l2, w), (s3, l3, dy)], {
             layer_norm_bwd(x, w, dy, d, eps)
         });
         Ok((out, Shape::from(n + 2 * d)))
+    }
+}
+
+/// ReLU whose backward is one pass, `g ⊙ [y > 0]` (PyTorch's: no gradient at exactly 0).
+struct ReluOp;
+
+/// Its backward: `(y, g)` → `g ⊙ [y > 0]`.
+struct ReluGrad;
+
+impl CustomOp1 for ReluOp {
+    fn name(&self) -> &'static str {
+        "r3dp-relu"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        fn run<T: Real>(x: &[T]) -> Vec<T> {
+            map_par(x, |v| if v > T::ZERO { v } else { T::ZERO })
+        }
+        let out = float_op!(self.name(), [(storage, layout, x)], run(x));
+        Ok((out, layout.shape().clone()))
+    }
+
+    fn bwd(&self, _x: &Tensor, res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(res.apply_op2_no_bwd(&grad.contiguous()?, &ReluGrad)?))
+    }
+}
+
+impl CustomOp2 for ReluGrad {
+    fn name(&self) -> &'static str {
+        "r3dp-relu-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        fn run<T: Real>(y: &[T], g: &[T]) -> Vec<T> {
+            let mut dx = vec![T::ZERO; y.len()];
+            let chunk = y.len().div_ceil(4 * rayon::current_num_threads()).max(4096);
+            dx.par_chunks_mut(chunk)
+                .zip(y.par_chunks(chunk).zip(g.par_chunks(chunk)))
+                .for_each(|(o, (y, g))| {
+                    for ((o, &yv), &gv) in o.iter_mut().zip(y).zip(g) {
+                        *o = if yv > T::ZERO { gv } else { T::ZERO };
+                    }
+                });
+            dx
+        }
+        let out = float_op!(self.name(), [(s1, l1, y), (s2, l2, g)], run(y, g));
+        Ok((out, l1.shape().clone()))
+    }
+}
+
+/// ReLU. Inference is candle's; in training one op each way (candle's backward builds a mask
+/// tensor, converts it and multiplies: four passes per call, and it passes the gradient at 0).
+pub fn relu(x: &Tensor) -> Result<Tensor> {
+    if fused(&[Some(x)]) {
+        x.contiguous()?.apply_op1(ReluOp)
+    } else {
+        x.relu()
+    }
+}
+
+/// GELU (erf form), `x · Φ(x)`, with the analytic backward `Φ(x) + x · φ(x)`.
+struct GeluOp;
+
+/// Its backward: `(x, g)` → `g ⊙ (Φ(x) + x φ(x))`.
+struct GeluGrad;
+
+/// Elementwise over a slice, in chunks across the pool.
+fn map_par<T: Real>(x: &[T], f: impl Fn(T) -> T + Sync) -> Vec<T> {
+    let mut y = vec![T::ZERO; x.len()];
+    let chunk = x.len().div_ceil(4 * rayon::current_num_threads()).max(4096);
+    y.par_chunks_mut(chunk)
+        .zip(x.par_chunks(chunk))
+        .for_each(|(y, x)| {
+            for (o, &v) in y.iter_mut().zip(x) {
+                *o = f(v);
+            }
+        });
+    y
+}
+
+/// candle's `gelu_erf` kernel, step for step: `(erf(v / √2) + 1) · 0.5 · v`.
+fn gelu<T: Real>(v: T) -> T {
+    let h = T::from_f64(0.5);
+    ((v * T::from_f64(std::f64::consts::FRAC_1_SQRT_2)).erf() + T::ONE) * h * v
+}
+
+impl CustomOp1 for GeluOp {
+    fn name(&self) -> &'static str {
+        "r3dp-gelu-erf"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let out = float_op!(self.name(), [(storage, layout, x)], map_par(x, gelu));
+        Ok((out, layout.shape().clone()))
+    }
+
+    fn bwd(&self, x: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(x.apply_op2_no_bwd(&grad.contiguous()?, &GeluGrad)?))
+    }
+}
+
+impl CustomOp2 for GeluGrad {
+    fn name(&self) -> &'static str {
+        "r3dp-gelu-erf-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        fn run<T: Real>(x: &[T], g: &[T]) -> Vec<T> {
+            let inv_sqrt_2pi = 1.0 / (2.0 * std::f64::consts::PI).sqrt();
+            let mut dx = vec![T::ZERO; x.len()];
+            let chunk = x.len().div_ceil(4 * rayon::current_num_threads()).max(4096);
+            dx.par_chunks_mut(chunk)
+                .zip(x.par_chunks(chunk).zip(g.par_chunks(chunk)))
+                .for_each(|(o, (x, g))| {
+                    for ((o, &v), &gv) in o.iter_mut().zip(x).zip(g) {
+                        let v64 = v.f64();
+                        let cdf = 0.5
+                            * (1.0
+                                + (v * T::from_f64(std::f64::consts::FRAC_1_SQRT_2))
+                                    .erf()
+                                    .f64());
+                        let pdf = (-0.5 * v64 * v64).exp() * inv_sqrt_2pi;
+                        *o = T::from_f64(gv.f64() * (cdf + v64 * pdf));
+                    }
+                });
+            dx
+        }
+        let out = float_op!(self.name(), [(s1, l1, x), (s2, l2, g)], run(x, g));
+        Ok((out, l1.shape().clone()))
+    }
+}
+
+/// GELU, erf form (PyTorch's default `nn.GELU()`). Inference is candle's `gelu_erf`; in training
+/// one op with an exact analytic backward (candle's runs ten elementwise passes with rounded
+/// constants).
+pub fn gelu_erf(x: &Tensor) -> Result<Tensor> {
+    if fused(&[Some(x)]) {
+        x.contiguous()?.apply_op1(GeluOp)
+    } else {
+        x.gelu_erf()
     }
 }
 
@@ -237,11 +358,7 @@ impl CustomOp1 for SoftmaxOp {
             y
         }
         let d = *layout.dims().last().unwrap_or(&1);
-        let out = match storage {
-            CpuStorage::F32(x) => CpuStorage::F32(run(slice(x, layout, self.name())?, d)),
-            CpuStorage::F64(x) => CpuStorage::F64(run(slice(x, layout, self.name())?, d)),
-            other => candle_core::bail!("{}: unsupported dtype {:?}", self.name(), other.dtype()),
-        };
+        let out = float_op!(self.name(), [(storage, layout, x)], run(x, d));
         Ok((out, layout.shape().clone()))
     }
 
@@ -282,19 +399,7 @@ impl CustomOp2 for SoftmaxGrad {
             dx
         }
         let d = self.0;
-        let out = match (s1, s2) {
-            (CpuStorage::F32(a), CpuStorage::F32(b)) => CpuStorage::F32(run(
-                slice(a, l1, self.name())?,
-                slice(b, l2, self.name())?,
-                d,
-            )),
-            (CpuStorage::F64(a), CpuStorage::F64(b)) => CpuStorage::F64(run(
-                slice(a, l1, self.name())?,
-                slice(b, l2, self.name())?,
-                d,
-            )),
-            (a, _) => candle_core::bail!("{}: unsupported dtype {:?}", self.name(), a.dtype()),
-        };
+        let out = float_op!(self.name(), [(s1, l1, s), (s2, l2, g)], run(s, g, d));
         Ok((out, l1.shape().clone()))
     }
 }
@@ -462,14 +567,7 @@ mod tests {
                     run(crate::Kernels::Candle, bias),
                 );
                 for (i, (a, b)) in ours.iter().zip(&theirs).enumerate() {
-                    let d = (a - b)
-                        .unwrap()
-                        .abs()
-                        .unwrap()
-                        .max_all()
-                        .unwrap()
-                        .to_scalar::<f64>()
-                        .unwrap();
+                    let d = crate::gradcheck::max_abs_diff(a, b).unwrap();
                     assert!(
                         d < 1e-10,
                         "{shape:?} bias {bias}: output {i} differs by {d}"
@@ -477,6 +575,46 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn relu_matches_candle_forward_and_its_gradient_checks() {
+        let x = var(15, &[2, 5, 9]);
+        let plain = x.as_tensor().detach();
+        assert_eq!(
+            crate::gradcheck::max_abs_diff(&relu(x.as_tensor()).unwrap(), &plain.relu().unwrap())
+                .unwrap(),
+            0.0
+        );
+        let r = check(|t| relu(&t[0]), std::slice::from_ref(&x), 48).unwrap();
+        assert!(r.max_rel_err < 1e-6, "{r:?}");
+    }
+
+    #[test]
+    fn gelu_matches_candle_forward_bit_for_bit_and_its_gradient_checks() {
+        let x32 = Tensor::from_vec(
+            crate::init::randn_f32(13, 4 * 1001),
+            (4, 1001),
+            &candle_core::Device::Cpu,
+        )
+        .unwrap()
+        .affine(3.0, 0.0)
+        .unwrap();
+        let v = Var::from_tensor(&x32).unwrap();
+        let ours = gelu_erf(v.as_tensor()).unwrap();
+        let theirs = x32.gelu_erf().unwrap();
+        let d = (ours - theirs)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert_eq!(d, 0.0);
+        let x = var(14, &[3, 7, 5]);
+        let r = check(|t| gelu_erf(&t[0]), std::slice::from_ref(&x), 48).unwrap();
+        assert!(r.max_rel_err < 1e-6, "{r:?}");
     }
 
     #[test]

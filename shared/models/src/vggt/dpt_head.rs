@@ -16,7 +16,7 @@ use crate::dinov2::PATCH;
 use crate::{Error, Result};
 use candle_core::{Module, Tensor};
 use candle_nn::{Init, VarBuilder};
-use r3dp_nn::ops::LayerNorm;
+use r3dp_nn::ops::{LayerNorm, relu};
 
 fn conv_w(c_out: usize, c_in: usize, k: usize, vb: &VarBuilder) -> candle_core::Result<Tensor> {
     let b = 1.0 / ((c_in * k * k) as f64).sqrt();
@@ -110,8 +110,8 @@ impl Rcu {
 
 impl Module for Rcu {
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let r = x.relu()?;
-        self.conv2.forward(&self.conv1.forward(&r)?.relu()?)? + r
+        let r = relu(x)?;
+        self.conv2.forward(&relu(&self.conv1.forward(&r)?)?)? + r
     }
 }
 
@@ -361,7 +361,7 @@ impl DptHead {
         )?)?;
         let out = self
             .output_conv2b
-            .forward(&self.output_conv2a.forward(&out)?.relu()?)?; // [S, 2, H, W]
+            .forward(&relu(&self.output_conv2a.forward(&out)?)?)?; // [S, 2, H, W]
         let depth = out.narrow(1, 0, 1)?.squeeze(1)?.exp()?;
         let conf = (out.narrow(1, 1, 1)?.squeeze(1)?.exp()? + 1.0)?;
         Ok((depth, conf))
