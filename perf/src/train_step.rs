@@ -337,14 +337,17 @@ fn measure(
     Ok(())
 }
 
+/// Builds one case's step (weights, inputs, forward closure).
+type Builder<'a> = Box<dyn Fn() -> Result<Step<'static>> + 'a>;
+
 /// The child process: every case with both kernel sets; a case that fails is recorded as such.
 fn worker(a: &Args, out: &Path) -> Result<()> {
     let mut h = Histograms::new();
     let mut errors = Vec::new();
-    let cases: [(&str, Box<dyn Fn() -> Result<Step<'static>>>); 4] = [
+    let cases: [(&str, Builder); 4] = [
         (
             "ResNet-18-GN + UNet1D",
-            Box::new(|| resnet_unet(a.batch)) as Box<dyn Fn() -> Result<Step<'static>>>,
+            Box::new(|| resnet_unet(a.batch)) as Builder,
         ),
         ("TFPNet", Box::new(tfpnet_step)),
         ("VGGT cpu-small + DPT", Box::new(vggt_step)),

@@ -93,6 +93,9 @@ impl Window {
                         let d = &mut row[oy * self.wo..][..self.wo];
                         d[..xlo].fill(T::ZERO);
                         d[xhi..].fill(T::ZERO);
+                        if xlo == xhi {
+                            continue; // this tap sees only padding in every column
+                        }
                         let first = xlo * self.stride + kx - self.pad;
                         if self.stride == 1 {
                             d[xlo..xhi].copy_from_slice(&line[first..first + xhi - xlo]);
@@ -123,6 +126,9 @@ impl Window {
                         let line =
                             &mut plane[(oy * self.stride + ky - self.pad) * self.w..][..self.w];
                         let src = &row[oy * self.wo..][..self.wo];
+                        if xlo == xhi {
+                            continue;
+                        }
                         let first = xlo * self.stride + kx - self.pad;
                         for (j, &v) in src[xlo..xhi].iter().enumerate() {
                             line[first + j * self.stride] += v;
@@ -334,6 +340,13 @@ pub fn conv2d(
     }
     let g = Window::new((c_in, h, wd), (kh, kw), stride, padding)?;
     let tracked = x.track_op() || w.track_op() || bias.is_some_and(|b| b.track_op());
+    if tracked && (x.elem_count() == 0 || w.elem_count() == 0 || g.positions() == 0) {
+        candle_core::bail!(
+            "conv2d: empty input {:?} or kernel {:?} (nothing to train)",
+            x.dims(),
+            w.dims()
+        );
+    }
     let y = if tracked && crate::kernels() == crate::Kernels::R3dp {
         x.contiguous()?
             .apply_op2(&w.contiguous()?.reshape((c_out, g.patch()))?, Conv2dOp(g))?
@@ -525,7 +538,7 @@ pub fn max_pool2d_k3s2p1(x: &Tensor) -> Result<Tensor> {
         return pad_const(&pad_const(x, 2, f64::MIN)?, 3, f64::MIN)?.max_pool2d_with_stride(3, 2);
     }
     let (_, _, h, w) = x.dims4()?;
-    if crate::kernels() == crate::Kernels::R3dp {
+    if crate::kernels() == crate::Kernels::R3dp && x.elem_count() > 0 {
         let g = Window::new((1, h, w), (3, 3), 2, 1)?;
         return x.contiguous()?.apply_op1(MaxPoolOp(g));
     }
@@ -665,6 +678,26 @@ mod tests {
         }
     }
 
+    /// Inputs narrower than the padding: some taps see only padding in every column (the 7×7/2
+    /// stem at width 2, a 5×5 at width 1).
+    #[test]
+    fn conv2d_trains_where_whole_taps_fall_in_the_padding() {
+        for (h, w, k, stride, pad) in [(2, 2, 7, 2, 3), (3, 1, 5, 1, 2), (1, 4, 5, 2, 2)] {
+            let x = t64(12, &[2, 3, h, w]);
+            let wt = t64(13, &[4, 3, k, k]);
+            let builtin = conv2d(&x, &wt, None, stride, pad).unwrap();
+            let xv = Var::from_tensor(&x).unwrap();
+            let ours = conv2d(xv.as_tensor(), &wt, None, stride, pad).unwrap();
+            assert!(
+                max_abs(&builtin, &ours) < 1e-12,
+                "{h}×{w} k{k} s{stride} p{pad}"
+            );
+            let vars = [x, wt].map(|t| Var::from_tensor(&t).unwrap());
+            let r = check(|t| conv2d(&t[0], &t[1], None, stride, pad), &vars, 24).unwrap();
+            assert!(r.max_rel_err < 1e-4, "{h}×{w} k{k} s{stride} p{pad}: {r:?}");
+        }
+    }
+
     #[test]
     fn conv2d_rejects_mismatched_channels_and_tiny_inputs() {
         let x = t64(7, &[1, 3, 4, 4]);
@@ -746,7 +779,7 @@ mod tests {
             assert_eq!(ours.dims(), &[2, 3, (h - 1) / 2 + 1, (w - 1) / 2 + 1]);
             assert_eq!(ours.dims(), builtin.dims());
             assert!(max_abs(&ours, &builtin) == 0.0, "{h}×{w}");
-            let r = check(|t| max_pool2d_k3s2p1(&t[0]), &[xv.clone()], 48).unwrap();
+            let r = check(|t| max_pool2d_k3s2p1(&t[0]), std::slice::from_ref(&xv), 48).unwrap();
             assert!(r.max_rel_err < 1e-4, "{h}×{w}: {r:?}");
             // Without ties the shifted-view version (the `Candle` set) routes the same gradient.
             let grad = |k| {

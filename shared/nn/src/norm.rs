@@ -10,7 +10,7 @@
 //! means taken over each group's `C/G · S` elements, as in PyTorch's `native_group_norm_backward`.
 
 use crate::cpu::{Real, float_op};
-use candle_core::{CpuStorage, CustomOp3, Layout, Module, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp3, DType, Layout, Module, Result, Shape, Tensor};
 use candle_nn::VarBuilder;
 use rayon::prelude::*;
 
@@ -195,7 +195,7 @@ pub fn group_norm(
         );
     }
     let c = dims[1];
-    if groups == 0 || c % groups != 0 {
+    if groups == 0 || !c.is_multiple_of(groups) {
         candle_core::bail!("group_norm: {c} channels do not split into {groups} groups");
     }
     if weight.dims() != [c] || bias.dims() != [c] {
@@ -206,14 +206,25 @@ pub fn group_norm(
         );
     }
     let tracked = x.track_op() || weight.track_op() || bias.track_op();
-    if !tracked || crate::kernels() == crate::Kernels::Candle {
-        // candle-nn's composition, step for step (sum / n, not mean), so inference is unchanged.
+    let fused_dtype = matches!(x.dtype(), DType::F32 | DType::F64);
+    if !tracked || crate::kernels() == crate::Kernels::Candle || !fused_dtype || x.elem_count() == 0
+    {
+        // candle-nn's composition, step for step (sum / n, not mean; half types in f32), so
+        // inference is unchanged.
+        let x_dtype = x.dtype();
+        let x = match x_dtype {
+            DType::F16 | DType::BF16 => x.to_dtype(DType::F32)?,
+            _ => x.clone(),
+        };
         let n = dims[2..].iter().product::<usize>() * c / groups;
         let xs = x.reshape((dims[0], groups, n))?;
         let mean = (xs.sum_keepdim(2)? / n as f64)?;
         let xc = xs.broadcast_sub(&mean)?;
         let var = (xc.sqr()?.sum_keepdim(2)? / n as f64)?;
-        let y = xc.broadcast_div(&(var + eps)?.sqrt()?)?.reshape(dims)?;
+        let y = xc
+            .broadcast_div(&(var + eps)?.sqrt()?)?
+            .to_dtype(x_dtype)?
+            .reshape(dims)?;
         let mut shape = vec![1; dims.len()];
         shape[1] = c;
         return y
@@ -240,7 +251,7 @@ pub struct GroupNorm {
 impl GroupNorm {
     /// Loads `weight` and `bias` of size `channels`.
     pub fn new(groups: usize, channels: usize, eps: f64, vb: VarBuilder) -> Result<Self> {
-        if groups == 0 || channels % groups != 0 {
+        if groups == 0 || !channels.is_multiple_of(groups) {
             candle_core::bail!("GroupNorm: {channels} channels do not split into {groups} groups");
         }
         Ok(Self {

@@ -20,6 +20,7 @@ fn tracked(ts: &[Option<&Tensor>]) -> bool {
 fn fused(ts: &[Option<&Tensor>]) -> bool {
     tracked(ts)
         && crate::kernels() == crate::Kernels::R3dp
+        && ts.iter().flatten().all(|t| t.elem_count() > 0)
         && ts
             .iter()
             .flatten()
@@ -413,8 +414,11 @@ pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>, eps: f64) 
     {
         return candle_nn::ops::layer_norm(&x.contiguous()?, weight, b, eps as f32);
     }
-    if fused(&[Some(x), Some(weight), bias]) {
-        let d = x.dim(D::Minus1)?;
+    let d = x.dim(D::Minus1)?;
+    // The fused op takes per-feature parameters of exactly `[d]`; other (broadcastable) shapes
+    // take the composition.
+    let per_feature = weight.dims() == [d] && bias.is_none_or(|b| b.dims() == [d]);
+    if per_feature && fused(&[Some(x), Some(weight), bias]) {
         let zeros;
         let b = match bias {
             Some(b) => b,
