@@ -210,16 +210,7 @@ impl CustomOp2 for ReluGrad {
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         fn run<T: Real>(y: &[T], g: &[T]) -> Vec<T> {
-            let mut dx = vec![T::ZERO; y.len()];
-            let chunk = y.len().div_ceil(4 * rayon::current_num_threads()).max(4096);
-            dx.par_chunks_mut(chunk)
-                .zip(y.par_chunks(chunk).zip(g.par_chunks(chunk)))
-                .for_each(|(o, (y, g))| {
-                    for ((o, &yv), &gv) in o.iter_mut().zip(y).zip(g) {
-                        *o = if yv > T::ZERO { gv } else { T::ZERO };
-                    }
-                });
-            dx
+            map2_par(y, g, |yv, gv| if yv > T::ZERO { gv } else { T::ZERO })
         }
         let out = float_op!(self.name(), [(s1, l1, y), (s2, l2, g)], run(y, g));
         Ok((out, l1.shape().clone()))
@@ -251,6 +242,20 @@ fn map_par<T: Real>(x: &[T], f: impl Fn(T) -> T + Sync) -> Vec<T> {
         .for_each(|(y, x)| {
             for (o, &v) in y.iter_mut().zip(x) {
                 *o = f(v);
+            }
+        });
+    y
+}
+
+/// `f(a_i, b_i)` over two slices of one length, in chunks across the pool.
+fn map2_par<T: Real>(a: &[T], b: &[T], f: impl Fn(T, T) -> T + Sync) -> Vec<T> {
+    let mut y = vec![T::ZERO; a.len()];
+    let chunk = a.len().div_ceil(4 * rayon::current_num_threads()).max(4096);
+    y.par_chunks_mut(chunk)
+        .zip(a.par_chunks(chunk).zip(b.par_chunks(chunk)))
+        .for_each(|(y, (a, b))| {
+            for ((o, &u), &v) in y.iter_mut().zip(a).zip(b) {
+                *o = f(u, v);
             }
         });
     y
@@ -291,23 +296,13 @@ impl CustomOp2 for GeluGrad {
     ) -> Result<(CpuStorage, Shape)> {
         fn run<T: Real>(x: &[T], g: &[T]) -> Vec<T> {
             let inv_sqrt_2pi = 1.0 / (2.0 * std::f64::consts::PI).sqrt();
-            let mut dx = vec![T::ZERO; x.len()];
-            let chunk = x.len().div_ceil(4 * rayon::current_num_threads()).max(4096);
-            dx.par_chunks_mut(chunk)
-                .zip(x.par_chunks(chunk).zip(g.par_chunks(chunk)))
-                .for_each(|(o, (x, g))| {
-                    for ((o, &v), &gv) in o.iter_mut().zip(x).zip(g) {
-                        let v64 = v.f64();
-                        let cdf = 0.5
-                            * (1.0
-                                + (v * T::from_f64(std::f64::consts::FRAC_1_SQRT_2))
-                                    .erf()
-                                    .f64());
-                        let pdf = (-0.5 * v64 * v64).exp() * inv_sqrt_2pi;
-                        *o = T::from_f64(gv.f64() * (cdf + v64 * pdf));
-                    }
-                });
-            dx
+            map2_par(x, g, |v, gv| {
+                let v64 = v.f64();
+                let half = T::from_f64(std::f64::consts::FRAC_1_SQRT_2);
+                let cdf = 0.5 * (1.0 + (v * half).erf().f64());
+                let pdf = (-0.5 * v64 * v64).exp() * inv_sqrt_2pi;
+                T::from_f64(gv.f64() * (cdf + v64 * pdf))
+            })
         }
         let out = float_op!(self.name(), [(s1, l1, x), (s2, l2, g)], run(x, g));
         Ok((out, l1.shape().clone()))
