@@ -50,6 +50,15 @@ impl Real for f64 {
     }
 }
 
+/// Mean and `1 / sqrt(var + eps)` of one normalisation group or row (two passes in f64, biased
+/// variance, as PyTorch's GroupNorm and LayerNorm).
+pub(crate) fn mean_rstd<T: Real>(v: &[T], eps: f64) -> (f64, f64) {
+    let n = v.len() as f64;
+    let mean = v.iter().map(|x| x.f64()).sum::<f64>() / n;
+    let var = v.iter().map(|x| (x.f64() - mean).powi(2)).sum::<f64>() / n;
+    (mean, 1.0 / (var + eps).sqrt())
+}
+
 /// The contiguous part of a storage that `layout` describes, or an error naming the op.
 pub(crate) fn slice<'a, T>(data: &'a [T], layout: &Layout, op: &str) -> Result<&'a [T]> {
     match layout.contiguous_offsets() {

@@ -9,7 +9,7 @@
 //!
 //! means taken over each group's `C/G · S` elements, as in PyTorch's `native_group_norm_backward`.
 
-use crate::cpu::{Real, float_op};
+use crate::cpu::{Real, float_op, mean_rstd};
 use candle_core::{CpuStorage, CustomOp3, DType, Layout, Module, Result, Shape, Tensor};
 use candle_nn::VarBuilder;
 use rayon::prelude::*;
@@ -24,19 +24,11 @@ struct Dims {
 }
 
 impl Dims {
-    /// Mean and 1/sqrt(var + eps) of one group's elements (two passes, biased variance).
-    fn stats<T: Real>(&self, g: &[T]) -> (f64, f64) {
-        let n = g.len() as f64;
-        let mean = g.iter().map(|v| v.f64()).sum::<f64>() / n;
-        let var = g.iter().map(|v| (v.f64() - mean).powi(2)).sum::<f64>() / n;
-        (mean, 1.0 / (var + self.eps).sqrt())
-    }
-
     /// One image: `y = (x − mean) · rstd · γ + β`.
     fn forward<T: Real>(&self, x: &[T], w: &[T], b: &[T], y: &mut [T]) {
         let n = self.c / self.groups * self.s;
         for (xg, (yg, g)) in x.chunks(n).zip(y.chunks_mut(n).zip(0..)) {
-            let (mean, rstd) = self.stats(xg);
+            let (mean, rstd) = mean_rstd(xg, self.eps);
             let c0 = g * (self.c / self.groups);
             for (k, (xc, yc)) in xg.chunks(self.s).zip(yg.chunks_mut(self.s)).enumerate() {
                 let scale = rstd * w[c0 + k].f64();
@@ -58,7 +50,7 @@ impl Dims {
         for g in 0..self.groups {
             let r = g * n..(g + 1) * n;
             let (xg, dyg) = (&x[r.clone()], &dy[r.clone()]);
-            let (mean, rstd) = self.stats(xg);
+            let (mean, rstd) = mean_rstd(xg, self.eps);
             // Means of ĝ and ĝ·x̂ over the group, and the per-channel parameter sums.
             let (mut m1, mut m2) = (0.0, 0.0);
             for k in 0..cg {

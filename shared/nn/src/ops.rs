@@ -4,7 +4,7 @@
 //! (inference), and a composition of differentiable ops otherwise: the fused kernels of candle 0.11.1
 //! record no backward op, so gradients would silently stop there.
 
-use crate::cpu::{Real, float_op};
+use crate::cpu::{Real, float_op, mean_rstd};
 use candle_core::{
     CpuStorage, CustomOp1, CustomOp2, CustomOp3, D, Layout, Module, Result, Shape, Tensor,
 };
@@ -32,14 +32,6 @@ fn rows_per_task(rows: usize) -> usize {
     rows.div_ceil(4 * rayon::current_num_threads()).max(1)
 }
 
-/// Mean and 1/sqrt(var + eps) of one row (two passes, biased variance).
-fn row_stats<T: Real>(r: &[T], eps: f64) -> (f64, f64) {
-    let n = r.len() as f64;
-    let mean = r.iter().map(|v| v.f64()).sum::<f64>() / n;
-    let var = r.iter().map(|v| (v.f64() - mean).powi(2)).sum::<f64>() / n;
-    (mean, 1.0 / (var + eps).sqrt())
-}
-
 /// Fused LayerNorm over the last axis (`d` wide): `(x, γ, β)` → `y`.
 struct LayerNormOp {
     d: usize,
@@ -59,7 +51,7 @@ fn layer_norm_fwd<T: Real>(x: &[T], w: &[T], b: &[T], d: usize, eps: f64) -> Vec
         .zip(x.par_chunks(chunk))
         .for_each(|(y, x)| {
             for (yr, xr) in y.chunks_mut(d).zip(x.chunks(d)) {
-                let (mean, rstd) = row_stats(xr, eps);
+                let (mean, rstd) = mean_rstd(xr, eps);
                 for (((o, &v), &wv), &bv) in yr.iter_mut().zip(xr).zip(w).zip(b) {
                     *o = T::from_f64((v.f64() - mean) * rstd * wv.f64() + bv.f64());
                 }
@@ -78,7 +70,7 @@ fn layer_norm_bwd<T: Real>(x: &[T], w: &[T], dy: &[T], d: usize, eps: f64) -> Ve
         .map(|(dx, (x, dy))| {
             let (mut dw, mut db) = (vec![0.0; d], vec![0.0; d]);
             for ((dxr, xr), gr) in dx.chunks_mut(d).zip(x.chunks(d)).zip(dy.chunks(d)) {
-                let (mean, rstd) = row_stats(xr, eps);
+                let (mean, rstd) = mean_rstd(xr, eps);
                 let (mut m1, mut m2) = (0.0, 0.0);
                 for (j, (&v, &g)) in xr.iter().zip(gr).enumerate() {
                     let (xh, g) = ((v.f64() - mean) * rstd, g.f64());
