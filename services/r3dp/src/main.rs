@@ -6,6 +6,7 @@
 
 mod demo;
 mod sim_cmd;
+mod train_cmd;
 mod up_cmd;
 mod vggt_cmd;
 
@@ -42,6 +43,16 @@ enum Cmd {
     },
     /// Record scripted-expert episodes of a simulator task as MCAP files.
     Record(sim_cmd::RecordArgs),
+    /// Train a network of the stack from recorded episodes (`configs/train/<job>.toml`).
+    Train {
+        #[command(subcommand)]
+        cmd: TrainCmd,
+    },
+    /// Evaluate a trained network on held-out episodes.
+    Eval {
+        #[command(subcommand)]
+        cmd: EvalCmd,
+    },
     /// The built-in simulator.
     Sim {
         #[command(subcommand)]
@@ -84,6 +95,23 @@ enum SimCmd {
 }
 
 #[derive(Subcommand)]
+enum TrainCmd {
+    /// The slow system's teacher: VGGT (aggregator, depth and point heads) on rendered depth and
+    /// point maps.
+    Vggt(train_cmd::TrainArgs),
+    /// TFPNet distilled from the teacher (#16): not implemented yet.
+    Tfpnet(train_cmd::TrainArgs),
+    /// The policies (#17): not implemented yet.
+    Policy(train_cmd::TrainArgs),
+}
+
+#[derive(Subcommand)]
+enum EvalCmd {
+    /// Depth AbsRel, δ < 1.25 and point error of a trained teacher, with two baselines.
+    Vggt(train_cmd::EvalVggtArgs),
+}
+
+#[derive(Subcommand)]
 enum VggtCmd {
     /// Aggregator layers, backbone patch tokens, depth and confidence of a stack of images.
     Run(vggt_cmd::RunArgs),
@@ -111,6 +139,21 @@ fn main() {
         Cmd::Vggt {
             cmd: VggtCmd::Run(a),
         } => vggt_cmd::run(a),
+        Cmd::Train { cmd } => match cmd {
+            TrainCmd::Vggt(a) => match train_cmd::train_vggt(a) {
+                Ok(code) => std::process::exit(code),
+                Err(e) => Err(e),
+            },
+            TrainCmd::Tfpnet(_) | TrainCmd::Policy(_) => {
+                eprintln!(
+                    "error: `r3dp train tfpnet` and `r3dp train policy` are not implemented yet                      (issues #16 and #17); `r3dp train vggt` is"
+                );
+                std::process::exit(2);
+            }
+        },
+        Cmd::Eval {
+            cmd: EvalCmd::Vggt(a),
+        } => train_cmd::eval_vggt(a),
         Cmd::Camera(a) => r3dp_pipeline::camera::run(a),
         Cmd::SlowEncoder(a) => r3dp_pipeline::slow_encoder::run(a),
         Cmd::FastEncoder(a) => r3dp_pipeline::fast_encoder::run(a),

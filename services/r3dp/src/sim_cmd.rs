@@ -44,13 +44,19 @@ pub struct RecordArgs {
     out: PathBuf,
     #[command(flatten)]
     resolution: Resolution,
+    /// Draw each episode's light direction and ambient level from its seed (teacher training data).
+    #[arg(long)]
+    vary_light: bool,
     /// No progress bar (for logs and CI).
     #[arg(long)]
     no_progress: bool,
 }
 
 pub fn record(a: RecordArgs) -> Result<()> {
-    let config = a.resolution.env_config();
+    let config = EnvConfig {
+        vary_light: a.vary_light,
+        ..a.resolution.env_config()
+    };
     let bar = if a.no_progress {
         indicatif::ProgressBar::hidden()
     } else {

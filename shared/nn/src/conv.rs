@@ -354,6 +354,7 @@ pub fn conv2d(
         x.conv2d(&w.contiguous()?, padding, stride, 1, 1)?
     };
     match bias {
+        Some(bias) if tracked && crate::kernels() == crate::Kernels::R3dp => add_channel_bias(&y, bias),
         Some(bias) => y.broadcast_add(&bias.reshape((1, c_out, 1, 1))?),
         None => Ok(y),
     }
@@ -576,8 +577,104 @@ pub fn global_avg_pool2d(x: &Tensor) -> Result<Tensor> {
     x.mean(D::Minus1)?.mean(D::Minus1)
 }
 
+/// `x + b[c]` for `x` `[N, C, …]` and `b` `[C]`, one op each way. candle's `broadcast_add` takes
+/// the bias gradient with a generic strided reduction over `(N, H, W)` that cost 14 % of a VGGT
+/// training step (the DPT head's full-resolution convolutions); here it is one pass of plane sums.
+pub fn add_channel_bias(x: &Tensor, b: &Tensor) -> Result<Tensor> {
+    let c = x.dim(1)?;
+    if b.dims() != [c] {
+        candle_core::bail!("add_channel_bias: bias {:?} for {c} channels", b.dims());
+    }
+    x.contiguous()?.apply_op2(&b.contiguous()?, ChannelBias)
+}
+
+struct ChannelBias;
+
+/// The bias gradient: per-channel sums of `[N, C, …]`.
+struct ChannelSum;
+
+/// `(n, c, plane)` of an `[N, C, …]` layout.
+fn ncp(l: &Layout) -> (usize, usize, usize) {
+    let d = l.shape().dims();
+    let (n, c) = (d[0], d.get(1).copied().unwrap_or(1));
+    (n, c, d.iter().skip(2).product())
+}
+
+impl CustomOp2 for ChannelBias {
+    fn name(&self) -> &'static str {
+        "r3dp-channel-bias"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        fn run<T: Real>(x: &[T], b: &[T], c: usize, plane: usize) -> Vec<T> {
+            let mut y = x.to_vec();
+            y.par_chunks_mut(plane.max(1)).enumerate().for_each(|(i, p)| {
+                let v = b[i % c];
+                for o in p {
+                    *o = *o + v;
+                }
+            });
+            y
+        }
+        let (_, c, plane) = ncp(l1);
+        let out = float_op!(self.name(), [(s1, l1, x), (s2, l2, b)], run(x, b, c, plane));
+        Ok((out, l1.shape().clone()))
+    }
+
+    fn bwd(&self, _x: &Tensor, _b: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let gb = grad.contiguous()?.apply_op1_no_bwd(&ChannelSum)?;
+        Ok((Some(grad.clone()), Some(gb)))
+    }
+}
+
+impl CustomOp1 for ChannelSum {
+    fn name(&self) -> &'static str {
+        "r3dp-channel-sum"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        fn run<T: Real>(g: &[T], n: usize, c: usize, plane: usize) -> Vec<T> {
+            (0..c)
+                .into_par_iter()
+                .map(|ch| {
+                    let mut acc = 0.0f64;
+                    for i in 0..n {
+                        let p = &g[(i * c + ch) * plane..(i * c + ch + 1) * plane];
+                        acc += p.iter().map(|v| v.f64()).sum::<f64>();
+                    }
+                    T::from_f64(acc)
+                })
+                .collect()
+        }
+        let (n, c, plane) = ncp(l);
+        let out = float_op!(self.name(), [(s, l, g)], run(g, n, c, plane));
+        Ok((out, Shape::from(c)))
+    }
+}
+
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn channel_bias_matches_broadcast_add_and_its_gradient() {
+        use crate::gradcheck::randn_f64;
+        use candle_core::Var;
+        let max = |t: Tensor| t.abs().unwrap().max_all().unwrap().to_scalar::<f64>().unwrap();
+        for shape in [[2usize, 3, 5, 7], [1, 4, 6, 8]] {
+            let x = Var::from_tensor(&randn_f64(1, &shape)).unwrap();
+            let b = Var::from_tensor(&randn_f64(2, &[shape[1]])).unwrap();
+            let r = randn_f64(3, &shape);
+            let ours = add_channel_bias(x.as_tensor(), b.as_tensor()).unwrap();
+            let bias = b.as_tensor().reshape((1, shape[1], 1, 1)).unwrap();
+            let theirs = x.as_tensor().broadcast_add(&bias).unwrap();
+            assert!(max((&ours - &theirs).unwrap()) < 1e-12, "{shape:?}");
+            let ga = (ours * &r).unwrap().sum_all().unwrap().backward().unwrap();
+            let gb = (theirs * &r).unwrap().sum_all().unwrap().backward().unwrap();
+            for v in [&x, &b] {
+                let (p, q) = (ga.get(v.as_tensor()).unwrap(), gb.get(v.as_tensor()).unwrap());
+                assert!(max((p - q).unwrap()) < 1e-9, "{shape:?}: gradients differ");
+            }
+        }
+    }
     use super::*;
     use crate::gradcheck::check;
     use candle_core::Var;

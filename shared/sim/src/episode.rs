@@ -7,7 +7,11 @@
 //!   shows the outcome);
 //! * `/<view>/calibration` — `foxglove.CameraCalibration` (JSON), once per view, so Foxglove can show
 //!   the rig;
-//! * metadata record `r3dp.episode` — task, seed, success, steps, resolution, views, control period.
+//! * `/depth` — per frame, camera-frame depth of every view, `u16` little-endian `[V, H, W]` in units of
+//!   0.1 mm (0 = nothing hit); geometry supervision for the teacher VGGT (#15);
+//! * `/ids` — per frame, the object-id mask `u8` `[V, H, W]` (see [`crate::render::ids`]);
+//! * metadata record `r3dp.episode` — task, seed, success, steps, resolution, views, control period,
+//!   whether the light was varied.
 
 use crate::{ACTION_DIM, Env, EnvConfig, Error, Expert, PROPRIO_DIM, Task};
 use r3dp_recording::{Recording, Schema, WIRE_ENCODING, Writer};
@@ -17,12 +21,20 @@ use std::path::Path;
 
 const FRAMES: &str = "/frames";
 const ACTIONS: &str = "/actions";
+const DEPTH: &str = "/depth";
+const IDS: &str = "/ids";
+/// Depth unit of `/depth`: 0.1 mm, so `u16` covers 6.5 m at a quantisation far below the teacher's error.
+pub const DEPTH_UNIT_M: f32 = 1e-4;
 const META: &str = "r3dp.episode";
 const FORMAT: &str = "1";
 
 const FRAME_LAYOUT: &str = "r3dp.FrameHeader.v1 (872 bytes, #[repr(C)], little-endian; see \
 schemas/src/frame.rs) followed by its payload: num_views planar RGB8 images [3,H,W], zero padding \
 to 8 bytes, proprio_len f32";
+const DEPTH_LAYOUT: &str = "u16 little-endian [num_views, H, W]: camera-frame depth in units of 0.1 mm \
+(0 = nothing hit, or farther than 6.5535 m)";
+const IDS_LAYOUT: &str = "u8 [num_views, H, W]: object ids (0 background, 1 table, 10+i pad i, 20+i block \
+i, 30+arm gripper)";
 const ACTION_LAYOUT: &str = "f32 little-endian [10]: left x, y, z, yaw, grip; right x, y, z, yaw, grip \
 (grip >= 0.5 opens)";
 const CAMERA_CALIBRATION_SCHEMA: &str = r#"{"title":"foxglove.CameraCalibration","type":"object","properties":{"timestamp":{"type":"object","properties":{"sec":{"type":"integer"},"nsec":{"type":"integer"}}},"frame_id":{"type":"string"},"width":{"type":"integer"},"height":{"type":"integer"},"distortion_model":{"type":"string"},"D":{"type":"array","items":{"type":"number"}},"K":{"type":"array","items":{"type":"number"}},"R":{"type":"array","items":{"type":"number"}},"P":{"type":"array","items":{"type":"number"}}}}"#;
@@ -39,6 +51,8 @@ pub struct EpisodeMeta {
     pub height: u32,
     pub views: Vec<String>,
     pub control_dt: f32,
+    /// Whether the light direction was drawn from the seed ([`crate::EnvConfig::vary_light`]).
+    pub vary_light: bool,
 }
 
 /// A recorded episode, read back.
@@ -48,6 +62,20 @@ pub struct Episode {
     /// Wire frames with their log times (ns of simulated time).
     pub frames: Vec<(u64, FrameHeader, Vec<u8>)>,
     pub actions: Vec<[f32; ACTION_DIM]>,
+    /// Per frame, `[V, H, W]` depth in [`DEPTH_UNIT_M`] (empty for episodes recorded before #15).
+    pub depth: Vec<Vec<u16>>,
+    /// Per frame, `[V, H, W]` object ids (empty for episodes recorded before #15).
+    pub ids: Vec<Vec<u8>>,
+}
+
+/// Quantises metres to the `/depth` unit; misses and anything beyond the range become 0 (invalid).
+pub fn quantize_depth(m: f32) -> u16 {
+    let q = (m / DEPTH_UNIT_M).round();
+    if m > 0.0 && q.is_finite() && q <= f32::from(u16::MAX) {
+        q as u16
+    } else {
+        0
+    }
 }
 
 /// Runs the scripted expert on `task`/`seed` and records the episode to `path` (atomically).
@@ -100,14 +128,36 @@ pub fn record(
         w.write(ch, 0, msg.to_string().as_bytes())?;
     }
     let dt_ns = (f64::from(config.control_dt) * 1e9).round() as u64;
+    let depth = w.channel(
+        DEPTH,
+        Schema::wire("r3dp.Depth.v1", DEPTH_LAYOUT),
+        "r3dp-u16le",
+        &BTreeMap::new(),
+    )?;
+    let ids = w.channel(
+        IDS,
+        Schema::wire("r3dp.ObjectIds.v1", IDS_LAYOUT),
+        "r3dp-u8",
+        &BTreeMap::new(),
+    )?;
     let mut success = env.success();
     let mut id = 0u64;
     loop {
         let t = id * dt_ns;
-        let (h, payload) = env.frame(id, t);
+        let h = env.frame_header(id, t);
+        let views = env.render();
         let mut msg = bytemuck::bytes_of(&h).to_vec();
-        msg.extend_from_slice(&payload);
+        let n = msg.len();
+        msg.resize(n + h.payload_bytes()?, 0);
+        env.write_payload(&h, &views, &mut msg[n..]);
         w.write(frames, t, &msg)?;
+        let d: Vec<u8> = views
+            .iter()
+            .flat_map(|v| v.depth.iter().flat_map(|&m| quantize_depth(m).to_le_bytes()))
+            .collect();
+        w.write(depth, t, &d)?;
+        let m: Vec<u8> = views.iter().flat_map(|v| v.ids.iter().copied()).collect();
+        w.write(ids, t, &m)?;
         if success || env.timed_out() {
             break;
         }
@@ -127,6 +177,7 @@ pub fn record(
         height: config.height,
         views: env.cameras.iter().map(|c| c.name.clone()).collect(),
         control_dt: config.control_dt,
+        vary_light: config.vary_light,
     };
     w.metadata(META, meta.to_map())?;
     w.finish()?;
@@ -147,6 +198,7 @@ impl EpisodeMeta {
             ("control_dt".into(), self.control_dt.to_string()),
             ("action_dim".into(), ACTION_DIM.to_string()),
             ("proprio_dim".into(), PROPRIO_DIM.to_string()),
+            ("vary_light".into(), self.vary_light.to_string()),
         ])
     }
 
@@ -182,6 +234,8 @@ impl EpisodeMeta {
             height: num(get("height")?, "height", &bad)?,
             views: get("views")?.split(',').map(str::to_owned).collect(),
             control_dt: num(get("control_dt")?, "control_dt", &bad)?,
+            // Absent in episodes recorded before #15, which all used the fixed light.
+            vary_light: m.get("vary_light").is_some_and(|v| v == "true"),
         })
     }
 }
@@ -257,6 +311,46 @@ impl Episode {
             })?;
             actions.push(a);
         }
+        let plane = meta.views.len() * meta.width as usize * meta.height as usize;
+        let mut depth = Vec::new();
+        for (i, m) in rec.on(DEPTH).enumerate() {
+            if m.data.len() != 2 * plane {
+                return Err(bad(format!(
+                    "depth message {i} has {} bytes, expected {} (u16 [{}, {}, {}])",
+                    m.data.len(),
+                    2 * plane,
+                    meta.views.len(),
+                    meta.height,
+                    meta.width
+                )));
+            }
+            depth.push(
+                m.data
+                    .chunks_exact(2)
+                    .map(|b| u16::from_le_bytes([b[0], b[1]]))
+                    .collect(),
+            );
+        }
+        let mut ids = Vec::new();
+        for (i, m) in rec.on(IDS).enumerate() {
+            if m.data.len() != plane {
+                return Err(bad(format!(
+                    "id-mask message {i} has {} bytes, expected {plane}",
+                    m.data.len()
+                )));
+            }
+            ids.push(m.data.to_vec());
+        }
+        if (!depth.is_empty() && depth.len() != frames.len())
+            || (!ids.is_empty() && ids.len() != frames.len())
+        {
+            return Err(bad(format!(
+                "{} frames but {} depth and {} id-mask messages; expected one of each per frame",
+                frames.len(),
+                depth.len(),
+                ids.len()
+            )));
+        }
         if frames.is_empty() || actions.len() + 1 != frames.len() {
             return Err(bad(format!(
                 "{} frames and {} actions; expected one action per frame but the last",
@@ -268,6 +362,8 @@ impl Episode {
             meta,
             frames,
             actions,
+            depth,
+            ids,
         })
     }
 }

@@ -78,6 +78,9 @@ pub struct EnvConfig {
     /// Simulated seconds per control step (the camera period).
     pub control_dt: f32,
     pub shadows: bool,
+    /// Draw the light's direction and the ambient level from the episode seed (off: the fixed light
+    /// every earlier recording used). Varies the teacher's training images (#15).
+    pub vary_light: bool,
 }
 
 impl Default for EnvConfig {
@@ -87,6 +90,7 @@ impl Default for EnvConfig {
             height: 126,
             control_dt: 0.1,
             shadows: true,
+            vary_light: false,
         }
     }
 }
@@ -113,10 +117,7 @@ impl Env {
                 expected: "8..=4096 pixels per side".into(),
             });
         }
-        let renderer = Renderer {
-            shadows: config.shadows,
-            ..Default::default()
-        };
+        let renderer = Renderer::for_episode(config.shadows, config.vary_light, seed);
         Ok(Self {
             task,
             seed,
@@ -132,6 +133,7 @@ impl Env {
     pub fn reset(&mut self, seed: u64) {
         self.seed = seed;
         self.world = self.task.spawn(seed);
+        self.renderer = Renderer::for_episode(self.config.shadows, self.config.vary_light, seed);
         self.steps = 0;
     }
 

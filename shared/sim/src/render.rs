@@ -174,6 +174,8 @@ pub struct Renderer {
     /// Direction *towards* the light.
     pub light: Vec3,
     pub shadows: bool,
+    /// Ambient share of the shading, in [0, 1].
+    pub ambient: f32,
 }
 
 impl Default for Renderer {
@@ -181,7 +183,28 @@ impl Default for Renderer {
         Self {
             light: Vec3::new(0.35, 0.25, 1.0).normalize(),
             shadows: true,
+            ambient: AMBIENT,
         }
+    }
+}
+
+impl Renderer {
+    /// The renderer of one episode: the fixed light, or with `vary_light` a light direction within
+    /// about 40° of the zenith and an ambient level in [0.25, 0.5], both drawn from `seed` (a stream of
+    /// its own, so the spawn is unchanged).
+    pub fn for_episode(shadows: bool, vary_light: bool, seed: u64) -> Self {
+        let mut r = Self {
+            shadows,
+            ..Self::default()
+        };
+        if vary_light {
+            use rand::{Rng, SeedableRng};
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x4c49_4748_5400_0000);
+            let (x, y) = (rng.random_range(-0.8f32..0.8), rng.random_range(-0.8f32..0.8));
+            r.light = Vec3::new(x, y, 1.0).normalize();
+            r.ambient = rng.random_range(0.25f32..0.5);
+        }
+        r
     }
 }
 
@@ -310,7 +333,7 @@ impl Renderer {
                         } else {
                             lambert
                         };
-                        let s = AMBIENT + (1.0 - AMBIENT) * lit;
+                        let s = self.ambient + (1.0 - self.ambient) * lit;
                         prim.albedo.map(|a| a * s)
                     }
                 };

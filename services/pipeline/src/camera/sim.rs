@@ -57,6 +57,7 @@ impl SimSource {
             height: p.height,
             control_dt: (1.0 / p.rate_hz) as f32,
             shadows: true,
+            vary_light: false,
         };
         let env = r3dp_sim::Env::new(task, p.camera.sim_seed, config)?;
         Ok(Self {

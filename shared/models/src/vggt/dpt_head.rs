@@ -240,7 +240,8 @@ fn uv_pos_embed(
     Ok(Tensor::from_vec(emb, (1, c, h, w), dev)?.to_dtype(dt)?)
 }
 
-/// The depth head.
+/// A DPT head: the depth head (2 output channels: depth, confidence) or the point head (4: x, y, z,
+/// confidence), as VGGT builds both from one class.
 pub struct DptHead {
     norm: LayerNorm,
     projects: Vec<Conv>,
@@ -254,8 +255,17 @@ pub struct DptHead {
 }
 
 impl DptHead {
-    /// Builds the head; `vb` at `depth_head`.
+    /// Builds the depth head; `vb` at `depth_head`.
     pub fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
+        Self::with_outputs(cfg, 2, vb)
+    }
+
+    /// Builds the point head (`output_dim = 4`); `vb` at `point_head`.
+    pub fn new_point(cfg: &Config, vb: VarBuilder) -> Result<Self> {
+        Self::with_outputs(cfg, 4, vb)
+    }
+
+    fn with_outputs(cfg: &Config, outputs: usize, vb: VarBuilder) -> Result<Self> {
         let dim_in = 2 * cfg.embed_dim;
         let oc = cfg.dpt_out_channels;
         let f = cfg.dpt_features;
@@ -308,18 +318,43 @@ impl DptHead {
             refine,
             output_conv1: Conv::new(f, half, 3, 1, 1, true, sc.pp("output_conv1"))?,
             output_conv2a: Conv::new(half, 32, 3, 1, 1, true, sc.pp("output_conv2").pp("0"))?,
-            output_conv2b: Conv::new(32, 2, 1, 0, 1, true, sc.pp("output_conv2").pp("2"))?,
+            output_conv2b: Conv::new(32, outputs, 1, 0, 1, true, sc.pp("output_conv2").pp("2"))?,
             taps: cfg.dpt_taps,
         })
     }
 
-    /// Depth `[S, H, W]` and confidence `[S, H, W]` for an `h × w` input.
+    /// Depth `[S, H, W]` (activation `exp`) and confidence `[S, H, W]` (`1 + exp`) for an `h × w`
+    /// input.
     pub fn forward(
         &self,
         tokens: &AggregatorOutput,
         h: usize,
         w: usize,
     ) -> Result<(Tensor, Tensor)> {
+        let out = self.forward_raw(tokens, h, w)?;
+        let depth = out.narrow(1, 0, 1)?.squeeze(1)?.exp()?;
+        let conf = (out.narrow(1, 1, 1)?.squeeze(1)?.exp()? + 1.0)?;
+        Ok((depth, conf))
+    }
+
+    /// The point head's output: points `[S, H, W, 3]` with VGGT's `inv_log` activation
+    /// (`sign(x)·(exp|x| − 1)`) and confidence `[S, H, W]` (`1 + exp`).
+    pub fn forward_points(
+        &self,
+        tokens: &AggregatorOutput,
+        h: usize,
+        w: usize,
+    ) -> Result<(Tensor, Tensor)> {
+        let out = self.forward_raw(tokens, h, w)?;
+        let xyz = out.narrow(1, 0, 3)?.permute((0, 2, 3, 1))?;
+        // sign(x)·(exp|x| − 1), written with candle ops that all have a backward.
+        let points = (xyz.sign()? * (xyz.abs()?.exp()? - 1.0)?)?;
+        let conf = (out.narrow(1, 3, 1)?.squeeze(1)?.exp()? + 1.0)?;
+        Ok((points, conf))
+    }
+
+    /// The raw `[S, outputs, H, W]` before the activations.
+    fn forward_raw(&self, tokens: &AggregatorOutput, h: usize, w: usize) -> Result<Tensor> {
         let (gh, gw) = tokens.grid;
         let aspect = w as f64 / h as f64;
         let mut levels = Vec::with_capacity(4);
@@ -361,9 +396,7 @@ impl DptHead {
         )?)?;
         let out = self
             .output_conv2b
-            .forward(&relu(&self.output_conv2a.forward(&out)?)?)?; // [S, 2, H, W]
-        let depth = out.narrow(1, 0, 1)?.squeeze(1)?.exp()?;
-        let conf = (out.narrow(1, 1, 1)?.squeeze(1)?.exp()? + 1.0)?;
-        Ok((depth, conf))
+            .forward(&relu(&self.output_conv2a.forward(&out)?)?)?; // [S, outputs, H, W]
+        Ok(out)
     }
 }

@@ -36,6 +36,10 @@ pub struct Config {
     pub dpt_out_channels: [usize; 4],
     /// Aggregator layers the DPT head reads.
     pub dpt_taps: [usize; 4],
+    /// Whether to build VGGT's point head (`point_head.*`, world points in the first view's camera
+    /// frame). The teacher trains it (#15); the services, which read only features and depth, leave
+    /// it out.
+    pub point_head: bool,
 }
 
 impl Config {
@@ -49,6 +53,7 @@ impl Config {
             dpt_features: 256,
             dpt_out_channels: [256, 512, 1024, 1024],
             dpt_taps: [4, 11, 17, 23],
+            point_head: false,
         }
     }
 
@@ -70,6 +75,7 @@ impl Config {
             dpt_features: 32,
             dpt_out_channels: [16, 32, 64, 64],
             dpt_taps: [1, 3, 5, 7],
+            point_head: false,
         }
     }
 
@@ -147,6 +153,8 @@ impl Config {
             dpt_features: dim("depth_head.scratch.layer1_rn.weight", 0)?,
             dpt_out_channels: [oc(0)?, oc(1)?, oc(2)?, oc(3)?],
             dpt_taps,
+            // Inference never needs it; the teacher's trainer and evaluation switch it on.
+            point_head: false,
         };
         cfg.validate()?;
         Ok(cfg)
@@ -183,6 +191,8 @@ pub struct Vggt {
     pub aggregator: Aggregator,
     /// The DPT depth head.
     pub depth_head: DptHead,
+    /// The DPT point head, when [`Config::point_head`].
+    pub point_head: Option<DptHead>,
     cfg: Config,
 }
 
@@ -194,6 +204,9 @@ pub struct VggtOutput {
     pub depth: Tensor,
     /// Confidence `[S, H, W]`, ≥ 1.
     pub depth_conf: Tensor,
+    /// Points `[S, H, W, 3]` in the first view's camera frame and their confidence `[S, H, W]`, when
+    /// asked for ([`Vggt::forward_with_points`]).
+    pub points: Option<(Tensor, Tensor)>,
 }
 
 impl Vggt {
@@ -203,6 +216,11 @@ impl Vggt {
         Ok(Self {
             aggregator: Aggregator::new(cfg, vb.pp("aggregator"))?,
             depth_head: DptHead::new(cfg, vb.pp("depth_head"))?,
+            point_head: if cfg.point_head {
+                Some(DptHead::new_point(cfg, vb.pp("point_head"))?)
+            } else {
+                None
+            },
             cfg: cfg.clone(),
         })
     }
@@ -215,16 +233,38 @@ impl Vggt {
     /// `images` `[S, 3, H, W]` in [0, 1]; keeps the aggregator layers in `keep` (the DPT taps are always
     /// computed and kept).
     pub fn forward(&self, images: &Tensor, keep: &[usize]) -> Result<VggtOutput> {
+        self.run(images, keep, false)
+    }
+
+    /// [`Self::forward`] plus the point head's output (an error without a point head).
+    pub fn forward_with_points(&self, images: &Tensor, keep: &[usize]) -> Result<VggtOutput> {
+        self.run(images, keep, true)
+    }
+
+    fn run(&self, images: &Tensor, keep: &[usize], points: bool) -> Result<VggtOutput> {
         let mut layers: Vec<usize> = keep.iter().chain(&self.cfg.dpt_taps).copied().collect();
         layers.sort_unstable();
         layers.dedup();
         let tokens = self.aggregator.forward(images, &layers)?;
         let (_, _, h, w) = images.dims4()?;
         let (depth, depth_conf) = self.depth_head.forward(&tokens, h, w)?;
+        let points = match (points, &self.point_head) {
+            (false, _) => None,
+            (true, Some(head)) => Some(head.forward_points(&tokens, h, w)?),
+            (true, None) => {
+                return Err(Error::Config {
+                    model: "vggt",
+                    field: "point_head",
+                    value: "false".into(),
+                    expected: "a model built with a point head for forward_with_points".into(),
+                });
+            }
+        };
         Ok(VggtOutput {
             tokens,
             depth,
             depth_conf,
+            points,
         })
     }
 }
@@ -253,6 +293,7 @@ mod tests {
             dpt_features: 16,
             dpt_out_channels: [8, 16, 32, 32],
             dpt_taps: [0, 1, 2, 2],
+            point_head: false,
         }
     }
 
@@ -409,6 +450,7 @@ mod tests {
             dpt_features: 32,
             dpt_out_channels: [16, 32, 64, 64],
             dpt_taps: [0, 0, 1, 1],
+            point_head: false,
         }
     }
 
@@ -536,6 +578,7 @@ mod tests {
     fn taps_beyond_the_model_are_rejected() {
         let cfg = Config {
             dpt_taps: [0, 1, 2, 3],
+            point_head: false,
             ..tiny()
         };
         let e = cfg.validate().unwrap_err().to_string();

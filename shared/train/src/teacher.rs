@@ -1,0 +1,966 @@
+//! The slow system's teacher: VGGT (aggregator, DPT depth head, DPT point head) trained on the
+//! simulator's rendered depth and point maps, with VGGT's confidence-weighted regression losses;
+//! and its evaluation (depth AbsRel, δ < 1.25, point error) against two baselines.
+//!
+//! Choices where VGGT's recipe does not fit one static, calibrated rig (README § Training):
+//! - no GT scale normalisation: the rig is metric and fixed, so depth and points are in metres
+//!   (VGGT divides by the mean point distance, ≈ 0.8 m here, nearly constant across frames);
+//! - no 98 % quantile filter and no ±100 clamps: rendered ground truth has no outliers;
+//! - the point head uses the same unweighted 4-scale gradient term as depth (VGGT's code leaves the
+//!   point loss disabled; its commented alternative is the "normal" term);
+//! - colour jitter only, no crops: a crop would change the intrinsics the services run with.
+
+use crate::checkpoint::{self, Sidecar};
+use crate::data::{self, ColorJitter, GeoFrame, GeoSet, Shuffler, Split};
+use crate::optim::{AdamW, AdamWConfig, Cosine, Ema, EmaConfig, clip_grad_norm};
+use crate::runlog::{Row, RunLog};
+use crate::{Error, Result, stream, write_atomic};
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::VarMap;
+use r3dp_models::vggt::{Config as VggtConfig, Vggt};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// The job name in configs and checkpoints.
+pub const JOB: &str = "vggt";
+
+/// `configs/train/vggt.toml`.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct VggtJob {
+    /// Must be "vggt".
+    pub job: String,
+    /// Seeds the initial weights, the shuffling and the augmentation.
+    pub seed: u64,
+    /// Threads for the kernels (0 = every core).
+    pub threads: usize,
+    pub data: DataConfig,
+    pub model: ModelConfig,
+    pub optim: OptimConfig,
+    pub loss: LossConfig,
+    pub augment: ColorJitter,
+    pub log: LogConfig,
+}
+
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DataConfig {
+    /// Folder of `r3dp record` episodes (relative paths: to the working directory).
+    pub episodes: PathBuf,
+    /// Episodes with `seed % m == 0` are the validation split.
+    pub validation_seed_modulo: u64,
+    /// Every n-th frame of each episode.
+    pub frame_stride: usize,
+}
+
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ModelConfig {
+    /// `cpu-small` (the pipeline's VGGT) or `tiny` (tests).
+    pub preset: String,
+}
+
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct OptimConfig {
+    /// Updates in the whole run (the cosine schedule's length).
+    pub steps: u64,
+    /// Multi-view frames per update.
+    pub batch: usize,
+    pub peak_lr: f64,
+    pub warmup_steps: u64,
+    /// Clip the global gradient norm to this (0 = off).
+    pub clip_grad_norm: f64,
+    pub adamw: AdamWConfig,
+    pub ema: EmaConfig,
+}
+
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LossConfig {
+    /// α of the −α·log(confidence) term (VGGT's code: 0.2).
+    pub alpha: f64,
+    /// Scales of the gradient term (strides 1, 2, 4, …).
+    pub gradient_scales: usize,
+    /// Weight of the point-map loss next to the depth loss.
+    pub point_weight: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LogConfig {
+    /// Log a training row every n updates.
+    pub every: u64,
+    /// Validation loss every n updates (and at the end).
+    pub validate_every: u64,
+    /// Validation frames (the first n of the split, in order).
+    pub validation_frames: usize,
+    /// Checkpoint every n updates …
+    pub checkpoint_every: u64,
+    /// … or after this many minutes since the last one, whichever comes first.
+    pub checkpoint_minutes: f64,
+}
+
+impl Default for VggtJob {
+    fn default() -> Self {
+        Self {
+            job: JOB.into(),
+            seed: 0,
+            threads: 0,
+            data: DataConfig::default(),
+            model: ModelConfig::default(),
+            optim: OptimConfig::default(),
+            loss: LossConfig::default(),
+            augment: ColorJitter::default(),
+            log: LogConfig::default(),
+        }
+    }
+}
+
+impl Default for DataConfig {
+    fn default() -> Self {
+        Self {
+            episodes: "data/teacher/train".into(),
+            validation_seed_modulo: 8,
+            frame_stride: 1,
+        }
+    }
+}
+
+impl Default for ModelConfig {
+    fn default() -> Self {
+        Self {
+            preset: "cpu-small".into(),
+        }
+    }
+}
+
+impl Default for OptimConfig {
+    fn default() -> Self {
+        Self {
+            steps: 2000,
+            batch: 1,
+            peak_lr: 3e-4,
+            warmup_steps: 100,
+            clip_grad_norm: 1.0,
+            adamw: AdamWConfig {
+                weight_decay: 0.05,
+                ..AdamWConfig::default()
+            },
+            ema: EmaConfig::default(),
+        }
+    }
+}
+
+impl Default for LossConfig {
+    fn default() -> Self {
+        Self {
+            alpha: 0.2,
+            gradient_scales: 4,
+            point_weight: 1.0,
+        }
+    }
+}
+
+impl Default for LogConfig {
+    fn default() -> Self {
+        Self {
+            every: 10,
+            validate_every: 250,
+            validation_frames: 24,
+            checkpoint_every: 250,
+            checkpoint_minutes: 5.0,
+        }
+    }
+}
+
+impl VggtJob {
+    /// Parses a job config; unknown keys, a wrong `job` and impossible values are errors naming
+    /// the file (and the line, for TOML errors).
+    pub fn parse(path: &Path, text: &str) -> Result<Self> {
+        let bad = |why: String| Error::Config {
+            path: path.to_owned(),
+            why,
+        };
+        let job: Self = toml::from_str(text).map_err(|e| bad(e.to_string()))?;
+        if job.job != JOB {
+            return Err(bad(format!("job = {:?}, this is the {JOB:?} trainer", job.job)));
+        }
+        if job.optim.steps == 0 || job.optim.batch == 0 {
+            return Err(bad("optim.steps and optim.batch must be at least 1".into()));
+        }
+        if !(job.optim.peak_lr > 0.0) || job.loss.gradient_scales > 8 || job.loss.alpha < 0.0 {
+            return Err(bad(
+                "optim.peak_lr must be > 0, loss.gradient_scales ≤ 8, loss.alpha ≥ 0".into(),
+            ));
+        }
+        preset(&job.model.preset).map_err(|e| bad(e.to_string()))?;
+        Ok(job)
+    }
+}
+
+/// The architecture of a preset, with the point head.
+pub fn preset(name: &str) -> Result<VggtConfig> {
+    let mut cfg = match name {
+        "cpu-small" => VggtConfig::cpu_small(),
+        "tiny" => {
+            let mut c = VggtConfig::cpu_small();
+            c.embed_dim = 32;
+            c.depth = 2;
+            c.num_heads = 1;
+            c.dino.embed_dim = 32;
+            c.dino.depth = 1;
+            c.dino.num_heads = 1;
+            c.dino.native_grid = 8;
+            c.dpt_features = 8;
+            c.dpt_out_channels = [4, 8, 8, 8];
+            c.dpt_taps = [0, 0, 1, 1];
+            c
+        }
+        other => {
+            return Err(Error::Invalid(format!(
+                "model.preset = {other:?}; the presets are \"cpu-small\" and \"tiny\""
+            )));
+        }
+    };
+    cfg.point_head = true;
+    Ok(cfg)
+}
+
+/// One frame as the network's input and targets.
+struct Batch {
+    images: Tensor,
+    depth: Tensor,
+    points: Tensor,
+    mask: Tensor,
+}
+
+fn batch(f: &GeoFrame, set: &GeoSet, jitter: Option<(&ColorJitter, u64, u64)>) -> Result<Batch> {
+    let (v, h, w) = (set.views, set.height, set.width);
+    let rgb = match jitter {
+        Some((j, seed, draw)) => j.apply(&f.rgb, v, Some(&mut stream(seed, "jitter", draw))),
+        None => ColorJitter::default().apply(&f.rgb, v, None::<&mut rand_chacha::ChaCha8Rng>),
+    };
+    let mask: Vec<f32> = f.depth.iter().map(|&d| f32::from(d > 0.0)).collect();
+    Ok(Batch {
+        images: data::tensor(rgb, &[v, 3, h, w])?,
+        depth: data::tensor(f.depth.clone(), &[v, h, w])?,
+        points: data::tensor(f.points_in_view0(h, w), &[v, h, w, 3])?,
+        mask: data::tensor(mask, &[v, h, w])?,
+    })
+}
+
+/// The loss terms of one frame.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Terms {
+    pub depth_conf: f64,
+    pub depth_reg: f64,
+    pub depth_grad: f64,
+    pub point_conf: f64,
+    pub point_reg: f64,
+    pub point_grad: f64,
+}
+
+const TERMS: [&str; 6] = [
+    "depth_conf",
+    "depth_reg",
+    "depth_grad",
+    "point_conf",
+    "point_reg",
+    "point_grad",
+];
+
+impl Terms {
+    fn to_vec(self) -> Vec<f64> {
+        vec![
+            self.depth_conf,
+            self.depth_reg,
+            self.depth_grad,
+            self.point_conf,
+            self.point_reg,
+            self.point_grad,
+        ]
+    }
+
+    fn add(&mut self, o: &Terms, k: f64) {
+        self.depth_conf += k * o.depth_conf;
+        self.depth_reg += k * o.depth_reg;
+        self.depth_grad += k * o.depth_grad;
+        self.point_conf += k * o.point_conf;
+        self.point_reg += k * o.point_reg;
+        self.point_grad += k * o.point_grad;
+    }
+}
+
+/// Every `stride`-th index of `n`, as a tensor for `index_select`.
+fn strided(n: usize, stride: usize) -> Result<Tensor> {
+    let idx: Vec<u32> = (0..n).step_by(stride).map(|i| i as u32).collect();
+    Ok(Tensor::new(idx, &Device::Cpu)?)
+}
+
+/// VGGT's gradient term ("grad", not confidence-weighted) at `scales` strides: the mean absolute
+/// difference of neighbouring residuals along W and H over valid pairs, divided by the valid
+/// elements (× channels), averaged over scales. `diff` `[S, H, W, C]`, `mask` `[S, H, W]`.
+fn gradient_loss(diff: &Tensor, mask: &Tensor, scales: usize) -> Result<Tensor> {
+    let (_, h, w, c) = diff.dims4()?;
+    let mut total: Option<Tensor> = None;
+    let mut n = 0usize;
+    for s in 0..scales {
+        let st = 1usize << s;
+        if h.div_ceil(st) < 2 || w.div_ceil(st) < 2 {
+            break;
+        }
+        let (ih, iw) = (strided(h, st)?, strided(w, st)?);
+        let d = diff.index_select(&ih, 1)?.index_select(&iw, 2)?;
+        let m = mask.index_select(&ih, 1)?.index_select(&iw, 2)?;
+        let md = m.unsqueeze(3)?;
+        let d = d.broadcast_mul(&md)?;
+        let (hh, ww) = (d.dim(1)?, d.dim(2)?);
+        let mx = (m.narrow(2, 1, ww - 1)? * m.narrow(2, 0, ww - 1)?)?.unsqueeze(3)?;
+        let my = (m.narrow(1, 1, hh - 1)? * m.narrow(1, 0, hh - 1)?)?.unsqueeze(3)?;
+        let gx = (d.narrow(2, 1, ww - 1)? - d.narrow(2, 0, ww - 1)?)?
+            .abs()?
+            .broadcast_mul(&mx)?;
+        let gy = (d.narrow(1, 1, hh - 1)? - d.narrow(1, 0, hh - 1)?)?
+            .abs()?
+            .broadcast_mul(&my)?;
+        let count = m.sum_all()?.to_scalar::<f32>()? as f64 * c as f64;
+        if count == 0.0 {
+            continue;
+        }
+        let term = ((gx.sum_all()? + gy.sum_all()?)? / count)?;
+        total = Some(match total {
+            None => term,
+            Some(t) => (t + term)?,
+        });
+        n += 1;
+    }
+    match total {
+        Some(t) => Ok((t / n as f64)?),
+        None => Ok(diff.sum_all()?.zeros_like()?),
+    }
+}
+
+/// The confidence-weighted regression loss of one output: `mean(r·C − α·log C)`,
+/// `mean(r)` and the gradient term, over valid pixels; `r` the per-pixel L2 residual.
+fn regression(
+    pred: &Tensor,
+    gt: &Tensor,
+    conf: &Tensor,
+    mask: &Tensor,
+    cfg: &LossConfig,
+) -> Result<(Tensor, Tensor, Tensor)> {
+    let n = mask.sum_all()?.to_scalar::<f32>()?.max(1.0) as f64;
+    let diff = (pred - gt)?;
+    // ‖·‖₂ over channels; the 1e-12 keeps the derivative finite at a zero residual.
+    let r = (diff.sqr()?.sum(3)? + 1e-12)?.sqrt()?;
+    let r = (r * mask)?;
+    let conf_term = ((r.mul(conf)? - (conf.log()? * cfg.alpha)?)? * mask)?.sum_all()?;
+    let loss_conf = (conf_term / n)?;
+    let loss_reg = (r.sum_all()? / n)?;
+    let loss_grad = gradient_loss(&diff, mask, cfg.gradient_scales)?;
+    Ok((loss_conf, loss_reg, loss_grad))
+}
+
+/// The teacher's loss on one frame: depth (conf + reg + grad) + point_weight · points (the same).
+fn frame_loss(net: &Vggt, b: &Batch, cfg: &LossConfig) -> Result<(Tensor, Terms)> {
+    let out = net.forward_with_points(&b.images, &[])?;
+    let (pts, pconf) = out.points.expect("a teacher has a point head");
+    let (dc, dr, dg) = regression(
+        &out.depth.unsqueeze(3)?,
+        &b.depth.unsqueeze(3)?,
+        &out.depth_conf,
+        &b.mask,
+        cfg,
+    )?;
+    let (pc, pr, pg) = regression(&pts, &b.points, &pconf, &b.mask, cfg)?;
+    let depth = ((&dc + &dr)? + &dg)?;
+    let point = ((&pc + &pr)? + &pg)?;
+    let loss = (depth + (point * cfg.point_weight)?)?;
+    let s = |t: &Tensor| -> Result<f64> { Ok(f64::from(t.to_scalar::<f32>()?)) };
+    let terms = Terms {
+        depth_conf: s(&dc)?,
+        depth_reg: s(&dr)?,
+        depth_grad: s(&dg)?,
+        point_conf: s(&pc)?,
+        point_reg: s(&pr)?,
+        point_grad: s(&pg)?,
+    };
+    Ok((loss, terms))
+}
+
+/// Options of one invocation (not part of the job: they do not change the result).
+#[derive(Debug, Clone, Default)]
+pub struct RunOptions {
+    /// Continue from the run directory's checkpoint.
+    pub resume: bool,
+    /// Stop (with a checkpoint) after this update, before `optim.steps` (tests, time-boxed runs).
+    pub stop_after: Option<u64>,
+}
+
+/// Progress, for a bar.
+#[derive(Debug, Clone, Copy)]
+pub struct Progress {
+    pub step: u64,
+    pub total: u64,
+    pub loss: f64,
+    pub lr: f64,
+    pub samples_per_s: f64,
+}
+
+/// What a run did.
+#[derive(Debug, Clone)]
+pub struct Summary {
+    pub step: u64,
+    pub train_seconds: f64,
+    pub samples: u64,
+    pub last_val_loss: Option<f64>,
+    /// The exported EMA weights.
+    pub weights: PathBuf,
+}
+
+/// Builds the teacher with seeded initial weights; its parameters by name.
+pub fn build(cfg: &VggtConfig, seed: u64) -> Result<(Vggt, Vec<(String, Var)>)> {
+    let vm = VarMap::new();
+    let net = Vggt::new(cfg, r3dp_nn::seeded_vars(seed, &vm, DType::F32, &Device::Cpu))?;
+    let params = vm
+        .data()
+        .lock()
+        .expect("varmap lock")
+        .iter()
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect();
+    Ok((net, params))
+}
+
+/// Trains (or resumes) the teacher described by `job` into `out`.
+pub fn train(
+    job: &VggtJob,
+    out: &Path,
+    opts: &RunOptions,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<Summary> {
+    let files = data::list_episodes(&job.data.episodes)?;
+    let data_hash = data::hash_files(&files)?;
+    let m = job.data.validation_seed_modulo;
+    let train_set = data::load_geo(&files, Split::Train, m, job.data.frame_stride)?;
+    let val_set = data::load_geo(&files, Split::Validation, m, job.data.frame_stride).ok();
+    let cfg = preset(&job.model.preset)?;
+    let (net, params) = build(&cfg, job.seed)?;
+    let mut opt = AdamW::new(params, job.optim.adamw)?;
+    let mut ema = Ema::new(opt.params(), job.optim.ema)?;
+    let config_text = toml::to_string(job).expect("a job serialises");
+    let ckpt = out.join("checkpoint");
+    let mut side = Sidecar {
+        job: JOB.into(),
+        step: 0,
+        seed: job.seed,
+        data_hash: data_hash.clone(),
+        code_version: checkpoint::code_version().into(),
+        config: config_text.clone(),
+        train_seconds: 0.0,
+        samples: 0,
+        ema_updates: 0,
+        tensor_bytes: 0,
+        tensor_crc32: String::new(),
+    };
+    if opts.resume {
+        let loaded = checkpoint::load(&ckpt, JOB)?;
+        let old = &loaded.sidecar;
+        if old.config != config_text || old.data_hash != data_hash {
+            return Err(Error::Checkpoint {
+                path: ckpt.join(checkpoint::SIDECAR),
+                why: format!(
+                    "was made with {} (data {}); this run has {} (data {}) — resume with the same \
+                     config and episodes, or start a new --out",
+                    if old.config == config_text { "this config" } else { "another config" },
+                    old.data_hash,
+                    if old.config == config_text { "the same config" } else { "a different config" },
+                    data_hash
+                ),
+            });
+        }
+        checkpoint::restore(&loaded, &mut opt, &mut ema)?;
+        side = Sidecar {
+            code_version: side.code_version,
+            ..loaded.sidecar.clone()
+        };
+    } else if ckpt.join(checkpoint::SIDECAR).exists() {
+        return Err(Error::Checkpoint {
+            path: ckpt,
+            why: "exists: pass --resume to continue it, or choose another --out".into(),
+        });
+    }
+    std::fs::create_dir_all(out).map_err(crate::io_err(out))?;
+    write_atomic(&out.join("job.toml"), config_text.as_bytes())?;
+    let mut log = RunLog::new(out, &TERMS, opts.resume.then_some(side.step))?;
+    let sched = Cosine {
+        peak_lr: job.optim.peak_lr,
+        warmup: job.optim.warmup_steps,
+        total: job.optim.steps,
+    };
+    let mut shuffler = Shuffler::new(job.seed, train_set.frames.len());
+    let end = opts.stop_after.map_or(job.optim.steps, |s| s.min(job.optim.steps));
+    let weights = out.join("teacher.safetensors");
+    let mut last_ckpt = Instant::now();
+    let mut window = (Instant::now(), 0u64);
+    let mut acc = (0.0f64, Terms::default(), 0u64, 0.0f64);
+    let mut last_val = None;
+    let save = |side: &Sidecar, opt: &AdamW, ema: &Ema| -> Result<()> {
+        checkpoint::save(&ckpt, side, opt, ema)?;
+        checkpoint::export_weights(&weights, opt, ema, DType::F32)?;
+        write_weights_sidecar(&weights, &cfg, side)
+    };
+    while side.step < end {
+        let t0 = Instant::now();
+        let step = side.step;
+        let lr = sched.lr(step);
+        let mut loss_sum: Option<Tensor> = None;
+        let mut terms = Terms::default();
+        let b = job.optim.batch;
+        for k in 0..b {
+            let draw = step * b as u64 + k as u64;
+            let f = &train_set.frames[shuffler.get(draw)];
+            let batch = batch(f, &train_set, Some((&job.augment, job.seed, draw)))?;
+            let (l, t) = frame_loss(&net, &batch, &job.loss)?;
+            terms.add(&t, 1.0 / b as f64);
+            loss_sum = Some(match loss_sum {
+                None => l,
+                Some(s) => (s + l)?,
+            });
+        }
+        let loss = (loss_sum.expect("batch ≥ 1") / b as f64)?;
+        let loss_v = f64::from(loss.to_scalar::<f32>()?);
+        if !loss_v.is_finite() {
+            return Err(Error::Invalid(format!(
+                "step {step}: the loss is {loss_v}; the last checkpoint in {} is intact",
+                ckpt.display()
+            )));
+        }
+        let mut grads = loss.backward()?;
+        let gn = if job.optim.clip_grad_norm > 0.0 {
+            clip_grad_norm(&mut grads, opt.params(), job.optim.clip_grad_norm)?
+        } else {
+            f64::NAN
+        };
+        opt.step(&grads, lr)?;
+        drop(grads);
+        ema.update(opt.params())?;
+        side.step += 1;
+        side.samples += b as u64;
+        side.ema_updates = ema.updates();
+        side.train_seconds += t0.elapsed().as_secs_f64();
+        acc.0 += loss_v;
+        acc.1.add(&terms, 1.0);
+        acc.2 += 1;
+        acc.3 += gn;
+        window.1 += b as u64;
+        let sps = window.1 as f64 / window.0.elapsed().as_secs_f64().max(1e-9);
+        progress(Progress {
+            step: side.step,
+            total: job.optim.steps,
+            loss: loss_v,
+            lr,
+            samples_per_s: sps,
+        });
+        if side.step % job.log.every.max(1) == 0 || side.step == end {
+            let n = acc.2.max(1) as f64;
+            let mut t = Terms::default();
+            t.add(&acc.1, 1.0 / n);
+            log.push(Row {
+                step: side.step,
+                split: "train".into(),
+                loss: acc.0 / n,
+                lr,
+                grad_norm: acc.3 / n,
+                samples_per_s: sps,
+                terms: t.to_vec(),
+            })?;
+            acc = (0.0, Terms::default(), 0, 0.0);
+            window = (Instant::now(), 0);
+        }
+        let validate = side.step % job.log.validate_every.max(1) == 0 || side.step == job.optim.steps;
+        if validate && let Some(vs) = &val_set {
+            let (l, t) = validation_loss(&net, vs, job)?;
+            last_val = Some(l);
+            log.push(Row {
+                step: side.step,
+                split: "val".into(),
+                loss: l,
+                lr,
+                grad_norm: f64::NAN,
+                samples_per_s: f64::NAN,
+                terms: t.to_vec(),
+            })?;
+        }
+        let due = side.step % job.log.checkpoint_every.max(1) == 0
+            || last_ckpt.elapsed().as_secs_f64() >= 60.0 * job.log.checkpoint_minutes;
+        if due || side.step == end {
+            save(&side, &opt, &ema)?;
+            last_ckpt = Instant::now();
+        }
+    }
+    if !weights.exists() {
+        save(&side, &opt, &ema)?;
+    }
+    Ok(Summary {
+        step: side.step,
+        train_seconds: side.train_seconds,
+        samples: side.samples,
+        last_val_loss: last_val,
+        weights,
+    })
+}
+
+/// The mean loss over the first `log.validation_frames` validation frames (raw weights, as
+/// Diffusion Policy validates; no augmentation, no gradient).
+fn validation_loss(net: &Vggt, set: &GeoSet, job: &VggtJob) -> Result<(f64, Terms)> {
+    let n = job.log.validation_frames.min(set.frames.len()).max(1);
+    let mut sum = 0.0;
+    let mut terms = Terms::default();
+    // Spread the frames over the split rather than taking one episode's first frames.
+    let step = (set.frames.len() / n).max(1);
+    for f in set.frames.iter().step_by(step).take(n) {
+        let b = batch(f, set, None)?;
+        let (l, t) = frame_loss(net, &b, &job.loss)?;
+        sum += f64::from(l.detach().to_scalar::<f32>()?);
+        terms.add(&t, 1.0 / n as f64);
+    }
+    Ok((sum / n as f64, terms))
+}
+
+/// What the exported weights are: `<weights>.json` beside them.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct WeightsInfo {
+    pub job: String,
+    pub dpt_taps: [usize; 4],
+    pub step: u64,
+    pub samples: u64,
+    pub train_seconds: f64,
+    pub seed: u64,
+    pub data_hash: String,
+    pub code_version: String,
+    pub config: String,
+}
+
+fn info_path(weights: &Path) -> PathBuf {
+    weights.with_extension("json")
+}
+
+fn write_weights_sidecar(weights: &Path, cfg: &VggtConfig, side: &Sidecar) -> Result<()> {
+    let info = WeightsInfo {
+        job: side.job.clone(),
+        dpt_taps: cfg.dpt_taps,
+        step: side.step,
+        samples: side.samples,
+        train_seconds: side.train_seconds,
+        seed: side.seed,
+        data_hash: side.data_hash.clone(),
+        code_version: side.code_version.clone(),
+        config: side.config.clone(),
+    };
+    write_atomic(
+        &info_path(weights),
+        &serde_json::to_vec_pretty(&info).expect("serialises"),
+    )
+}
+
+/// Loads exported teacher weights (architecture from the shapes, DPT taps from the `.json` beside
+/// them), with the point head when `points` and the file has one.
+pub fn load_weights(weights: &Path, points: bool) -> Result<(Vggt, WeightsInfo)> {
+    let ipath = info_path(weights);
+    let text = std::fs::read_to_string(&ipath).map_err(|e| Error::Checkpoint {
+        path: ipath.clone(),
+        why: format!("cannot read the weights' description: {e}"),
+    })?;
+    let info: WeightsInfo = serde_json::from_str(&text).map_err(|e| Error::Checkpoint {
+        path: ipath.clone(),
+        why: format!("not a weights description: {e}"),
+    })?;
+    let (st, shapes) = r3dp_models::checkpoint::shapes(weights)?;
+    let mut cfg = VggtConfig::from_shapes(&shapes, info.dpt_taps)?;
+    cfg.point_head = points && shapes.contains_key("point_head.projects.0.weight");
+    let mut prefixes = vec!["aggregator.", "depth_head."];
+    if cfg.point_head {
+        prefixes.push("point_head.");
+    }
+    let (net, _) = r3dp_models::checkpoint::load(
+        weights,
+        st,
+        &prefixes,
+        &["aggregator.patch_embed.mask_token"],
+        DType::F32,
+        |vb| Vggt::new(&cfg, vb),
+    )?;
+    Ok((net, info))
+}
+
+// ---------------------------------------------------------------------------------------------
+// Evaluation.
+
+/// Accumulated metrics over a set of pixels.
+#[derive(Debug, Clone, Copy, Default, serde::Serialize)]
+pub struct Metrics {
+    pub pixels: u64,
+    pub abs_rel: f64,
+    pub delta_1_25: f64,
+    /// Mean point error, mm.
+    pub point_mm: f64,
+}
+
+#[derive(Debug, Clone, Copy, Default)]
+struct Acc {
+    n: u64,
+    abs_rel: f64,
+    delta: u64,
+    point: f64,
+}
+
+impl Acc {
+    fn add(&mut self, d_pred: f32, d_gt: f32, p_err: f64) {
+        let (p, g) = (f64::from(d_pred.max(1e-6)), f64::from(d_gt));
+        self.n += 1;
+        self.abs_rel += (p - g).abs() / g;
+        self.delta += u64::from((p / g).max(g / p) < 1.25);
+        self.point += p_err;
+    }
+
+    fn finish(&self) -> Metrics {
+        let n = self.n.max(1) as f64;
+        Metrics {
+            pixels: self.n,
+            abs_rel: self.abs_rel / n,
+            delta_1_25: self.delta as f64 / n,
+            point_mm: 1000.0 * self.point / n,
+        }
+    }
+}
+
+/// One method's metrics over all valid pixels and over object pixels (blocks and grippers).
+#[derive(Debug, Clone, Copy, serde::Serialize)]
+pub struct MethodMetrics {
+    pub all: Metrics,
+    pub objects: Metrics,
+}
+
+/// The evaluation table.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct EvalReport {
+    pub frames: usize,
+    pub episodes: Vec<(String, u64)>,
+    /// (method, metrics): the trained teacher, the per-pixel-mean baseline, random weights.
+    pub methods: Vec<(String, MethodMetrics)>,
+}
+
+/// Object pixels: blocks and grippers.
+fn is_object(id: u8) -> bool {
+    id >= r3dp_sim::render::ids::BLOCK
+}
+
+/// Per-pixel mean depth of the training frames (`[V, H, W]`, 0 where never valid).
+pub fn mean_depth(set: &GeoSet) -> Vec<f32> {
+    let n = set.views * set.height * set.width;
+    let (mut sum, mut cnt) = (vec![0.0f64; n], vec![0u32; n]);
+    for f in &set.frames {
+        for (i, &d) in f.depth.iter().enumerate() {
+            if d > 0.0 {
+                sum[i] += f64::from(d);
+                cnt[i] += 1;
+            }
+        }
+    }
+    sum.iter()
+        .zip(&cnt)
+        .map(|(&s, &c)| if c > 0 { (s / f64::from(c)) as f32 } else { 0.0 })
+        .collect()
+}
+
+/// A method's depth `[V·H·W]` and points `[V·H·W·3]` for one frame.
+type Prediction = (Vec<f32>, Vec<f32>);
+
+fn predict(net: &Vggt, f: &GeoFrame, set: &GeoSet) -> Result<Prediction> {
+    let b = batch(f, set, None)?;
+    let out = net.forward_with_points(&b.images, &[])?;
+    let depth = out.depth.flatten_all()?.to_vec1::<f32>()?;
+    let pts = out
+        .points
+        .expect("built with a point head")
+        .0
+        .flatten_all()?
+        .to_vec1::<f32>()?;
+    Ok((depth, pts))
+}
+
+/// Evaluates `weights` on the frames of `eval_files`, next to the per-pixel mean depth of
+/// `train_files` (its points unprojected through the true cameras) and the same architecture with
+/// seeded random weights. Writes depth pictures of `pictures` frames to `png` if given.
+pub fn evaluate(
+    weights: &Path,
+    train_files: &[PathBuf],
+    eval_files: &[PathBuf],
+    stride: usize,
+    png: Option<(&Path, usize)>,
+) -> Result<EvalReport> {
+    let (net, info) = load_weights(weights, true)?;
+    if net.point_head.is_none() {
+        return Err(Error::Checkpoint {
+            path: weights.to_owned(),
+            why: "has no point_head.* tensors; the evaluation needs the point head".into(),
+        });
+    }
+    let mut rcfg = net.config().clone();
+    rcfg.point_head = true;
+    let (random, _) = build(&rcfg, 0)?;
+    let train = data::load_geo(train_files, Split::All, 0, 1)?;
+    let mean = mean_depth(&train);
+    let eval = data::load_geo(eval_files, Split::All, 0, stride)?;
+    if (eval.views, eval.height, eval.width) != (train.views, train.height, train.width) {
+        return Err(Error::Data {
+            path: eval_files[0].clone(),
+            why: "the evaluation episodes' views or resolution differ from the training ones".into(),
+        });
+    }
+    let _ = info;
+    let names = ["trained teacher", "per-pixel mean depth (train set)", "random weights"];
+    let mut acc = [[Acc::default(); 2]; 3];
+    let (v, h, w) = (eval.views, eval.height, eval.width);
+    let mut pictures = 0usize;
+    // Pictures: spread over the evaluation set.
+    let pic_every = png.map_or(usize::MAX, |(_, n)| (eval.frames.len() / n.max(1)).max(1));
+    for (fi, f) in eval.frames.iter().enumerate() {
+        let gt_pts = f.points_in_view0(h, w);
+        let mut base = f.clone();
+        base.depth = mean.clone();
+        let base_pts = base.points_in_view0(h, w);
+        let preds = [
+            predict(&net, f, &eval)?,
+            (mean.clone(), base_pts),
+            predict(&random, f, &eval)?,
+        ];
+        for (m, (d, p)) in preds.iter().enumerate() {
+            for i in 0..v * h * w {
+                let g = f.depth[i];
+                if g <= 0.0 {
+                    continue;
+                }
+                let e = (0..3)
+                    .map(|c| f64::from(p[3 * i + c] - gt_pts[3 * i + c]).powi(2))
+                    .sum::<f64>()
+                    .sqrt();
+                acc[m][0].add(d[i], g, e);
+                if is_object(f.ids[i]) {
+                    acc[m][1].add(d[i], g, e);
+                }
+            }
+        }
+        if let Some((dir, n)) = png
+            && pictures < n
+            && fi % pic_every == 0
+        {
+            let path = dir.join(format!("{}-{:04}-f{:03}.png", f.task, f.episode_seed, f.frame));
+            depth_strip(&path, f, &preds[0].0, &mean, v, h, w)?;
+            pictures += 1;
+        }
+    }
+    Ok(EvalReport {
+        frames: eval.frames.len(),
+        episodes: eval.episodes.clone(),
+        methods: names
+            .iter()
+            .zip(acc)
+            .map(|(n, a)| {
+                (
+                    n.to_string(),
+                    MethodMetrics {
+                        all: a[0].finish(),
+                        objects: a[1].finish(),
+                    },
+                )
+            })
+            .collect(),
+    })
+}
+
+/// A perceptual colour ramp (a compact approximation of "turbo"), `t` in [0, 1].
+pub fn colour(t: f32) -> [u8; 3] {
+    let t = t.clamp(0.0, 1.0);
+    let r = (34.61 + t * (1172.33 - t * (10793.56 - t * (33300.12 - t * (38394.49 - t * 14825.05)))))
+        .clamp(0.0, 255.0);
+    let g = (23.31 + t * (557.33 + t * (1225.33 - t * (3574.96 - t * (1073.77 + t * 707.56)))))
+        .clamp(0.0, 255.0);
+    let b = (27.2 + t * (3211.1 - t * (15327.97 - t * (27814.0 - t * (22569.18 - t * 6838.66)))))
+        .clamp(0.0, 255.0);
+    [r as u8, g as u8, b as u8]
+}
+
+/// One PNG per frame: a row per view of [RGB | rendered depth | predicted depth | per-pixel mean],
+/// the depths on one colour scale (near = warm), black where the ground truth has no depth.
+fn depth_strip(
+    path: &Path,
+    f: &GeoFrame,
+    pred: &[f32],
+    mean: &[f32],
+    v: usize,
+    h: usize,
+    w: usize,
+) -> Result<()> {
+    let valid: Vec<f32> = f.depth.iter().copied().filter(|&d| d > 0.0).collect();
+    let lo = valid.iter().copied().fold(f32::INFINITY, f32::min);
+    let hi = valid.iter().copied().fold(0.0f32, f32::max);
+    let (ow, oh) = (4 * w, v * h);
+    let mut img = vec![0u8; ow * oh * 3];
+    let plane = h * w;
+    for view in 0..v {
+        for y in 0..h {
+            for x in 0..w {
+                let i = view * plane + y * w + x;
+                let row = (view * h + y) * ow;
+                for c in 0..3 {
+                    img[(row + x) * 3 + c] = f.rgb[(view * 3 + c) * plane + y * w + x];
+                }
+                let gt_valid = f.depth[i] > 0.0;
+                for (k, d) in [f.depth[i], pred[i], mean[i]].into_iter().enumerate() {
+                    let px = if gt_valid {
+                        colour(1.0 - (d - lo) / (hi - lo).max(1e-6))
+                    } else {
+                        [0, 0, 0]
+                    };
+                    let o = (row + (k + 1) * w + x) * 3;
+                    img[o..o + 3].copy_from_slice(&px);
+                }
+            }
+        }
+    }
+    let mut buf = Vec::new();
+    {
+        let mut enc = png::Encoder::new(&mut buf, ow as u32, oh as u32);
+        enc.set_color(png::ColorType::Rgb);
+        enc.set_depth(png::BitDepth::Eight);
+        let mut wr = enc
+            .write_header()
+            .map_err(|e| Error::Invalid(format!("{}: {e}", path.display())))?;
+        wr.write_image_data(&img)
+            .map_err(|e| Error::Invalid(format!("{}: {e}", path.display())))?;
+    }
+    write_atomic(path, &buf)
+}
+
+/// The report as a Markdown table.
+pub fn markdown(r: &EvalReport) -> String {
+    let mut s = String::from(
+        "| method | AbsRel (all) | δ<1.25 (all) | points mm (all) | AbsRel (objects) | δ<1.25 (objects) | points mm (objects) |\n|---|---|---|---|---|---|---|\n",
+    );
+    for (name, m) in &r.methods {
+        s.push_str(&format!(
+            "| {name} | {:.4} | {:.3} | {:.1} | {:.4} | {:.3} | {:.1} |\n",
+            m.all.abs_rel, m.all.delta_1_25, m.all.point_mm, m.objects.abs_rel, m.objects.delta_1_25, m.objects.point_mm
+        ));
+    }
+    let (all, obj) = r.methods.first().map_or((0, 0), |(_, m)| (m.all.pixels, m.objects.pixels));
+    s.push_str(&format!(
+        "\n{} frames of {} episodes; {all} valid pixels, {obj} object pixels (blocks and grippers).\n",
+        r.frames,
+        r.episodes.len()
+    ));
+    s
+}

@@ -1,0 +1,226 @@
+//! The trainer end to end on a tiny VGGT and one small recorded episode: the loss falls on a fixed
+//! frame, a resumed run is bit-identical to an uninterrupted one, and bad checkpoints are refused
+//! without touching anything.
+
+use r3dp_sim::{EnvConfig, Task, episode};
+use r3dp_train::checkpoint;
+use r3dp_train::teacher::{self, RunOptions, VggtJob};
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+/// One pick-place episode at 56×28 (a 4×2 patch grid), recorded once for all tests.
+fn episodes() -> &'static Path {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = std::env::temp_dir().join(format!("r3dp-train-test-{}", std::process::id()));
+        let config = EnvConfig {
+            width: 56,
+            height: 28,
+            vary_light: true,
+            ..Default::default()
+        };
+        for seed in [1, 2] {
+            let path = dir.join(format!("pick-place-{seed:04}.mcap"));
+            episode::record(Task::PickPlace, seed, config, &path, || {}).unwrap();
+        }
+        dir
+    })
+}
+
+/// A tiny job over the test episodes; seed 2 is the validation split (seed % 2 == 0).
+fn job(steps: u64, stride: usize) -> VggtJob {
+    let text = format!(
+        r#"
+job = "vggt"
+seed = 3
+threads = 0
+[data]
+episodes = "{}"
+validation_seed_modulo = 2
+frame_stride = {stride}
+[model]
+preset = "tiny"
+[optim]
+steps = {steps}
+batch = 2
+peak_lr = 3e-3
+warmup_steps = 2
+[log]
+every = 2
+validate_every = 4
+validation_frames = 2
+checkpoint_every = 3
+"#,
+        episodes().display()
+    );
+    VggtJob::parse(Path::new("test.toml"), &text).unwrap()
+}
+
+fn tensors(path: &Path) -> HashMap<String, Vec<u8>> {
+    let bytes = std::fs::read(path).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    st.tensors()
+        .into_iter()
+        .map(|(k, v)| (k, v.data().to_vec()))
+        .collect()
+}
+
+#[test]
+fn loss_falls_on_a_fixed_frame() {
+    // Stride 1000: the first frame of the one training episode, seen every step.
+    let dir = tempfile::tempdir().unwrap();
+    let j = job(60, 1000);
+    teacher::train(&j, dir.path(), &RunOptions::default(), &mut |_| {}).unwrap();
+    let csv = std::fs::read_to_string(dir.path().join("metrics.csv")).unwrap();
+    let train: Vec<f64> = csv
+        .lines()
+        .skip(1)
+        .filter(|l| l.split(',').nth(1) == Some("train"))
+        .map(|l| l.split(',').nth(2).unwrap().parse().unwrap())
+        .collect();
+    let (first, last) = (train[0], *train.last().unwrap());
+    assert!(
+        last < 0.5 * first,
+        "overfitting one frame: loss {first} → {last} (expected at least halved)"
+    );
+    assert!(dir.path().join("loss.svg").exists());
+    assert!(csv.contains(",val,"), "validation rows are logged");
+}
+
+#[test]
+fn resume_is_bit_identical() {
+    let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let j = job(8, 1);
+    teacher::train(&j, a.path(), &RunOptions::default(), &mut |_| {}).unwrap();
+    let half = RunOptions {
+        stop_after: Some(4),
+        ..Default::default()
+    };
+    teacher::train(&j, b.path(), &half, &mut |_| {}).unwrap();
+    let resume = RunOptions {
+        resume: true,
+        ..Default::default()
+    };
+    let s = teacher::train(&j, b.path(), &resume, &mut |_| {}).unwrap();
+    assert_eq!(s.step, 8);
+    let (ta, tb) = (
+        tensors(&a.path().join("checkpoint").join(checkpoint::TENSORS)),
+        tensors(&b.path().join("checkpoint").join(checkpoint::TENSORS)),
+    );
+    assert_eq!(ta.len(), tb.len());
+    assert!(ta.keys().any(|k| k.starts_with("adam.m.")) && ta.keys().any(|k| k.starts_with("ema.")));
+    for (k, v) in &ta {
+        assert!(tb[k] == *v, "{k} differs between 8 steps and 4 + resume + 4");
+    }
+    // The log of the resumed run is the uninterrupted one's (less the timing column).
+    let rows = |d: &Path| -> Vec<String> {
+        std::fs::read_to_string(d.join("metrics.csv"))
+            .unwrap()
+            .lines()
+            .map(|l| {
+                let f: Vec<&str> = l.split(',').collect();
+                [&f[..5], &f[6..]].concat().join(",")
+            })
+            .collect()
+    };
+    assert_eq!(rows(a.path()), rows(b.path()));
+}
+
+#[test]
+fn bad_checkpoints_are_refused_and_nothing_is_overwritten() {
+    let dir = tempfile::tempdir().unwrap();
+    let j = job(3, 1);
+    teacher::train(&j, dir.path(), &RunOptions::default(), &mut |_| {}).unwrap();
+    let ck = dir.path().join("checkpoint");
+    let snapshot = || -> Vec<(PathBuf, Vec<u8>)> {
+        let mut v: Vec<_> = std::fs::read_dir(&ck)
+            .unwrap()
+            .map(|e| {
+                let p = e.unwrap().path();
+                let b = std::fs::read(&p).unwrap();
+                (p, b)
+            })
+            .collect();
+        v.sort();
+        v
+    };
+    let resume = RunOptions {
+        resume: true,
+        ..Default::default()
+    };
+    let err = |j: &VggtJob| {
+        teacher::train(j, dir.path(), &resume, &mut |_| {})
+            .err()
+            .expect("refused")
+            .to_string()
+    };
+
+    // A fresh run into a directory that holds a checkpoint.
+    let before = snapshot();
+    let e = teacher::train(&j, dir.path(), &RunOptions::default(), &mut |_| {})
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("--resume"), "{e}");
+    // Another config.
+    let mut other = job(3, 1);
+    other.optim.peak_lr = 1e-4;
+    let e = err(&other);
+    assert!(e.contains("another config") && e.contains("checkpoint.json"), "{e}");
+    assert_eq!(snapshot(), before, "nothing was overwritten");
+
+    // Wrong job in the sidecar.
+    let side = ck.join(checkpoint::SIDECAR);
+    let text = std::fs::read_to_string(&side).unwrap();
+    std::fs::write(&side, text.replace("\"job\": \"vggt\"", "\"job\": \"tfpnet\"")).unwrap();
+    let e = err(&j);
+    assert!(e.contains("\"tfpnet\" checkpoint") && e.contains("checkpoint.json"), "{e}");
+    std::fs::write(&side, &text).unwrap();
+
+    // A truncated tensor file.
+    let tensors = ck.join(checkpoint::TENSORS);
+    let full = std::fs::read(&tensors).unwrap();
+    std::fs::write(&tensors, &full[..full.len() / 2]).unwrap();
+    let before = snapshot();
+    let e = err(&j);
+    assert!(e.contains("checkpoint.safetensors") && e.contains("truncated"), "{e}");
+    assert!(e.contains("nothing was overwritten"), "{e}");
+    assert_eq!(snapshot(), before);
+    std::fs::write(&tensors, &full).unwrap();
+
+    // Wrong shapes: the checkpoint against a model of another width, named by tensor.
+    let loaded = checkpoint::load(&ck, teacher::JOB).unwrap();
+    let mut cfg = teacher::preset("tiny").unwrap();
+    cfg.dpt_features = 16;
+    let (_, params) = teacher::build(&cfg, 0).unwrap();
+    let mut opt = r3dp_train::optim::AdamW::new(params, Default::default()).unwrap();
+    let mut ema = r3dp_train::optim::Ema::new(opt.params(), Default::default()).unwrap();
+    let e = checkpoint::restore(&loaded, &mut opt, &mut ema)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("model.depth_head.") && e.contains("expects"), "{e}");
+
+    // And the intact checkpoint still resumes.
+    let mut longer = j.clone();
+    longer.optim.steps = 3;
+    teacher::train(&longer, dir.path(), &resume, &mut |_| {}).unwrap();
+}
+
+#[test]
+fn configs_reject_unknown_keys_and_other_jobs() {
+    let p = Path::new("configs/train/x.toml");
+    let e = VggtJob::parse(p, "job = \"vggt\"\n[optim]\nstep = 3\n")
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("x.toml") && e.contains("unknown field") && e.contains("step"), "{e}");
+    let e = VggtJob::parse(p, "job = \"policy\"\n").err().unwrap().to_string();
+    assert!(e.contains("\"policy\""), "{e}");
+    let e = VggtJob::parse(p, "[model]\npreset = \"huge\"\n").err().unwrap().to_string();
+    assert!(e.contains("huge") && e.contains("cpu-small"), "{e}");
+    // The shipped config parses.
+    let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/train/vggt.toml");
+    VggtJob::parse(&shipped, &std::fs::read_to_string(&shipped).unwrap()).unwrap();
+}
