@@ -8,7 +8,7 @@ fn main() {
         .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_owned())
         .unwrap_or_else(|| "unknown".into());
     println!("cargo:rustc-env=R3DP_GIT_REV={rev}");
-    for p in ["../../.git/HEAD", "../../.git/index", "../../.git/refs/heads"] {
+    for p in ["../../.git/HEAD", "../../.git/refs/heads"] {
         println!("cargo:rerun-if-changed={p}");
     }
 }

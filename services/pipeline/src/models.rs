@@ -41,9 +41,25 @@ fn weights(p: &Pipeline, model_seed: u64) -> candle_nn::VarBuilder<'static> {
     r3dp_nn::seeded_var_builder(p.seed ^ model_seed, DType::F32, &Device::Cpu)
 }
 
-/// VGGT with seeded weights.
+/// VGGT: the trained weights `[pipeline.models] vggt` names (the `cpu-small` architecture; its
+/// point head, which the services do not use, is skipped), or seeded weights.
 pub fn vggt(p: &Pipeline) -> Result<vggt::Vggt> {
-    Ok(vggt::Vggt::new(&vggt_config(), weights(p, VGGT_SEED))?)
+    match &p.models.vggt {
+        Some(path) => {
+            let (st, _) = r3dp_models::checkpoint::shapes(path)?;
+            let (m, skipped) = r3dp_models::checkpoint::load(
+                path,
+                st,
+                &["aggregator.", "depth_head."],
+                &["aggregator.patch_embed.mask_token"],
+                DType::F32,
+                |vb| vggt::Vggt::new(&vggt_config(), vb),
+            )?;
+            tracing::info!(skipped, "VGGT weights from {}", path.display());
+            Ok(m)
+        }
+        None => Ok(vggt::Vggt::new(&vggt_config(), weights(p, VGGT_SEED))?),
+    }
 }
 
 /// TFPNet with seeded weights.
@@ -137,5 +153,45 @@ mod tests {
             assert_eq!(variant(&p), Variant::R3dp, "{mode:?} τ = {tau}");
             assert!(runs_tfpnet(&p), "{mode:?} τ = {tau}");
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Weights named by `[pipeline.models] vggt` are the ones the services run; a file of another
+    /// architecture is refused, naming the tensors.
+    #[test]
+    fn trained_vggt_weights_are_loaded_when_named() {
+        let dir = tempfile::tempdir().unwrap();
+        let vm = candle_nn::VarMap::new();
+        let mut cfg = vggt_config();
+        cfg.point_head = true;
+        let trained = vggt::Vggt::new(&cfg, r3dp_nn::seeded_vars(99, &vm, DType::F32, &Device::Cpu)).unwrap();
+        let path = dir.path().join("teacher.safetensors");
+        vm.save(&path).unwrap();
+        let mut p = Pipeline::default();
+        let x = Tensor::from_vec(r3dp_nn::init::randn_f32(1, 2 * 3 * 28 * 42), (2, 3, 28, 42), &Device::Cpu)
+            .unwrap()
+            .affine(0.2, 0.5)
+            .unwrap();
+        let seeded = vggt(&p).unwrap().forward(&x, &[]).unwrap().depth;
+        p.models.vggt = Some(path.clone());
+        let loaded = vggt(&p).unwrap().forward(&x, &[]).unwrap().depth;
+        let want = trained.forward(&x, &[]).unwrap().depth;
+        let diff = |a: &Tensor, b: &Tensor| (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert_eq!(diff(&loaded, &want), 0.0);
+        assert!(diff(&loaded, &seeded) > 0.0);
+        // Another width is refused, naming the tensors.
+        let vm2 = candle_nn::VarMap::new();
+        let mut small = vggt_config();
+        small.dpt_features = 16;
+        vggt::Vggt::new(&small, r3dp_nn::seeded_vars(1, &vm2, DType::F32, &Device::Cpu)).unwrap();
+        let bad = dir.path().join("other.safetensors");
+        vm2.save(&bad).unwrap();
+        p.models.vggt = Some(bad);
+        let e = format!("{:#}", vggt(&p).err().unwrap());
+        assert!(e.contains("depth_head.scratch") && e.contains("other.safetensors"), "{e}");
     }
 }

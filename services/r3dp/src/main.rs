@@ -103,6 +103,8 @@ enum TrainCmd {
     Tfpnet(train_cmd::TrainArgs),
     /// The policies (#17): not implemented yet.
     Policy(train_cmd::TrainArgs),
+    /// Write a run's EMA weights as the file to ship (optionally f16).
+    Export(train_cmd::ExportArgs),
 }
 
 #[derive(Subcommand)]
@@ -144,6 +146,7 @@ fn main() {
                 Ok(code) => std::process::exit(code),
                 Err(e) => Err(e),
             },
+            TrainCmd::Export(a) => train_cmd::export(a),
             TrainCmd::Tfpnet(_) | TrainCmd::Policy(_) => {
                 eprintln!(
                     "error: `r3dp train tfpnet` and `r3dp train policy` are not implemented yet                      (issues #16 and #17); `r3dp train vggt` is"

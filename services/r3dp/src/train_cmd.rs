@@ -152,3 +152,34 @@ pub fn eval_vggt(a: EvalVggtArgs) -> Result<()> {
     }
     Ok(())
 }
+
+#[derive(clap::Args)]
+pub struct ExportArgs {
+    /// The run directory (`r3dp train vggt --out`).
+    #[arg(long)]
+    run: PathBuf,
+    /// The weights file to write (its `.json` description beside it).
+    #[arg(long)]
+    out: PathBuf,
+    /// Store as f16 (half the size; loaded as f32).
+    #[arg(long)]
+    f16: bool,
+}
+
+/// `r3dp train export`: a run's EMA weights as the file to ship.
+pub fn export(a: ExportArgs) -> Result<()> {
+    let dtype = if a.f16 {
+        candle_core::DType::F16
+    } else {
+        candle_core::DType::F32
+    };
+    let info = teacher::export(&a.run, &a.out, dtype)?;
+    println!(
+        "{}: EMA weights of step {} ({} samples, {:.0} s of training) as {dtype:?}",
+        a.out.display(),
+        info.step,
+        info.samples,
+        info.train_seconds
+    );
+    Ok(())
+}

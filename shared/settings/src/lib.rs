@@ -137,6 +137,10 @@ pub struct Models {
     /// refused with a clear error, so no run silently uses random weights instead.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub bundle: Option<PathBuf>,
+    /// Trained weights of the slow encoder's VGGT (the teacher, `r3dp train export`), relative to the
+    /// config's folder; must be the `cpu-small` architecture. Without it VGGT has seeded weights.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub vggt: Option<PathBuf>,
 }
 
 impl Default for Models {
@@ -144,6 +148,7 @@ impl Default for Models {
         Self {
             preset: "cpu".into(),
             bundle: None,
+            vggt: None,
         }
     }
 }
@@ -296,6 +301,9 @@ impl Pipeline {
         if let Some(b) = &mut self.models.bundle {
             fix(b);
         }
+        if let Some(v) = &mut self.models.vggt {
+            fix(v);
+        }
     }
 
     /// Applies command-line overrides and checks the result again; on an error the settings are left
@@ -400,6 +408,18 @@ impl Pipeline {
                     "{:?}: the services run the CPU presets (\"cpu\"); the paper presets are for the \
                      perf harness (`r3dp-perf models --paper`)",
                     m.preset
+                ),
+            ));
+        }
+        if let Some(v) = &m.vggt
+            && !v.is_file()
+        {
+            return Err(bad(
+                "pipeline.models.vggt",
+                format!(
+                    "VGGT weights {} do not exist (make them with `r3dp train vggt` and `r3dp train \
+                     export`)",
+                    v.display()
                 ),
             ));
         }
@@ -648,6 +668,19 @@ mod tests {
         assert!(p.models.bundle.as_ref().unwrap().is_absolute());
         let e = p.validate().unwrap_err();
         assert!(e.message.contains("not implemented yet"), "{e}");
+    }
+
+    #[test]
+    fn vggt_weights_are_resolved_and_must_exist() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut p = Pipeline::from_toml("[pipeline.models]\nvggt = \"teacher.safetensors\"\n").unwrap();
+        p.resolve_paths(dir.path());
+        assert!(p.models.vggt.as_ref().unwrap().is_absolute());
+        let e = p.validate().unwrap_err();
+        assert_eq!(e.key, "pipeline.models.vggt");
+        assert!(e.message.contains("do not exist"), "{e}");
+        std::fs::write(dir.path().join("teacher.safetensors"), b"x").unwrap();
+        p.validate().unwrap();
     }
 
     #[test]

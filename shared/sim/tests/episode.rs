@@ -12,6 +12,8 @@ fn an_episode_reads_back_bit_exact() {
     let ep = Episode::read(&path).unwrap();
     assert_eq!(ep.meta, meta);
     assert_eq!(ep.frames.len() as u32, meta.steps + 1);
+    assert_eq!((ep.depth.len(), ep.ids.len()), (ep.frames.len(), ep.frames.len()));
+    assert!(!meta.vary_light);
 
     // The same episode simulated again gives the same bytes, frame by frame.
     let mut env = Env::new(Task::PickPlace, 3, config).unwrap();
@@ -24,6 +26,15 @@ fn an_episode_reads_back_bit_exact() {
             "frame {i} header"
         );
         assert!(payload == &p2, "frame {i} payload");
+        // Depth (0.1 mm) and the id mask are the renderer's.
+        let views = env.render();
+        let depth: Vec<u16> = views
+            .iter()
+            .flat_map(|v| v.depth.iter().map(|&d| episode::quantize_depth(d)))
+            .collect();
+        let ids: Vec<u8> = views.iter().flat_map(|v| v.ids.iter().copied()).collect();
+        assert!(ep.depth[i] == depth, "frame {i} depth");
+        assert!(ep.ids[i] == ids, "frame {i} ids");
         if i < ep.actions.len() {
             let a = expert.act(&env.world);
             assert_eq!(a, ep.actions[i], "action {i}");
@@ -89,4 +100,28 @@ fn truncated_or_foreign_files_are_clear_errors() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("missing.mcap"), "{e}");
+}
+
+#[test]
+fn depth_quantisation_and_the_seeded_light() {
+    assert_eq!(episode::quantize_depth(0.0), 0);
+    assert_eq!(episode::quantize_depth(0.81234), 8123);
+    assert_eq!(episode::quantize_depth(7.0), 0, "beyond 6.5535 m is invalid, not clamped");
+    assert_eq!(episode::quantize_depth(f32::NAN), 0);
+    let config = EnvConfig {
+        width: 56,
+        height: 28,
+        vary_light: true,
+        ..Default::default()
+    };
+    let a = Env::new(Task::PickPlace, 4, config).unwrap();
+    let b = Env::new(Task::PickPlace, 4, config).unwrap();
+    let c = Env::new(Task::PickPlace, 5, config).unwrap();
+    let fixed = Env::new(Task::PickPlace, 4, EnvConfig { vary_light: false, ..config }).unwrap();
+    assert_eq!(a.render(), b.render(), "the light is seeded");
+    assert_ne!(a.renderer.light, c.renderer.light);
+    assert_ne!(a.render()[0].rgb, fixed.render()[0].rgb);
+    // Geometry does not depend on the light.
+    assert_eq!(a.render()[0].depth, fixed.render()[0].depth);
+    assert_eq!(a.world.block_pose(0), fixed.world.block_pose(0));
 }

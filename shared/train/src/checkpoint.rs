@@ -102,6 +102,11 @@ pub struct Loaded {
 }
 
 impl Loaded {
+    /// Every tensor by its full key.
+    pub fn tensors(&self) -> impl Iterator<Item = (&str, &Tensor)> {
+        self.tensors.iter().map(|(k, t)| (k.as_str(), t))
+    }
+
     /// One tensor by its full key.
     pub fn get(&self, key: &str) -> Result<Tensor> {
         self.tensors

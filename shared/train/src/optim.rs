@@ -84,11 +84,15 @@ impl AdamW {
             let Some(g) = grads.get(p.as_tensor()) else {
                 continue;
             };
-            let m = ((&self.m[i] * b1)? + (g * (1.0 - b1))?)?;
-            let v = ((&self.v[i] * b2)? + (g.sqr()? * (1.0 - b2))?)?;
+            // Detached: a gradient's op graph reaches back into the step's forward graph (candle
+            // builds it from the tracked weights), and moments that kept it would chain every
+            // step's graph to the next — the memory grew by the whole graph each step.
+            let g = g.detach();
+            let m = ((&self.m[i] * b1)? + (&g * (1.0 - b1))?)?.detach();
+            let v = ((&self.v[i] * b2)? + (g.sqr()? * (1.0 - b2))?)?.detach();
             let denom = ((&v / bc2)?.sqrt()? + eps)?;
             let update = ((&m / bc1)? / denom)?;
-            let next = ((p.as_tensor() * (1.0 - lr * wd))? - (update * lr)?)?;
+            let next = ((p.as_tensor().detach() * (1.0 - lr * wd))? - (update * lr)?)?;
             p.set(&next)?;
             self.m[i] = m;
             self.v[i] = v;
@@ -146,7 +150,7 @@ pub fn clip_grad_norm(grads: &mut GradStore, params: &[(String, Var)], max_norm:
     if coef < 1.0 {
         for (_, p) in params {
             if let Some(g) = grads.get(p.as_tensor()) {
-                let scaled = (g * coef)?;
+                let scaled = (g.detach() * coef)?;
                 grads.insert(p.as_tensor(), scaled);
             }
         }
@@ -228,7 +232,7 @@ impl Ema {
     pub fn new(params: &[(String, Var)], cfg: EmaConfig) -> Result<Self> {
         let shadow = params
             .iter()
-            .map(|(_, p)| p.as_tensor().copy())
+            .map(|(_, p)| p.as_tensor().detach().copy())
             .collect::<candle_core::Result<Vec<_>>>()?;
         Ok(Self {
             cfg,
@@ -245,7 +249,8 @@ impl Ema {
     pub fn update(&mut self, params: &[(String, Var)]) -> Result<()> {
         let d = self.cfg.decay(self.updates);
         for (s, (_, p)) in self.shadow.iter_mut().zip(params) {
-            *s = ((&*s * d)? + (p.as_tensor() * (1.0 - d))?)?;
+            // Detached, or each average would hold the previous one (and the weights) alive.
+            *s = ((&*s * d)? + (p.as_tensor().detach() * (1.0 - d))?)?.detach();
         }
         self.updates += 1;
         Ok(())
@@ -335,6 +340,10 @@ mod tests {
             assert!((expect[j] - second[j]).abs() < 1e-6, "{expect:?} vs {second:?}");
         }
         assert_eq!(opt.steps(), 2);
+        // The moments hold no op graph (they would chain every step's graph to the next).
+        assert!(opt.state().iter().all(|(_, t)| !t.track_op()));
+        let ema = Ema::new(&p, EmaConfig::default()).unwrap();
+        assert!(ema.weights(&p).all(|(_, t)| !t.track_op()));
     }
 
     #[test]

@@ -292,6 +292,11 @@ impl Terms {
     }
 }
 
+/// A scalar tensor's value as f64, whatever its float type.
+fn scalar(t: &Tensor) -> Result<f64> {
+    Ok(t.to_dtype(DType::F64)?.to_scalar::<f64>()?)
+}
+
 /// Every `stride`-th index of `n`, as a tensor for `index_select`.
 fn strided(n: usize, stride: usize) -> Result<Tensor> {
     let idx: Vec<u32> = (0..n).step_by(stride).map(|i| i as u32).collect();
@@ -324,7 +329,7 @@ fn gradient_loss(diff: &Tensor, mask: &Tensor, scales: usize) -> Result<Tensor> 
         let gy = (d.narrow(1, 1, hh - 1)? - d.narrow(1, 0, hh - 1)?)?
             .abs()?
             .broadcast_mul(&my)?;
-        let count = m.sum_all()?.to_scalar::<f32>()? as f64 * c as f64;
+        let count = scalar(&m.sum_all()?)? * c as f64;
         if count == 0.0 {
             continue;
         }
@@ -350,7 +355,7 @@ fn regression(
     mask: &Tensor,
     cfg: &LossConfig,
 ) -> Result<(Tensor, Tensor, Tensor)> {
-    let n = mask.sum_all()?.to_scalar::<f32>()?.max(1.0) as f64;
+    let n = scalar(&mask.sum_all()?)?.max(1.0);
     let diff = (pred - gt)?;
     // ‖·‖₂ over channels; the 1e-12 keeps the derivative finite at a zero residual.
     let r = (diff.sqr()?.sum(3)? + 1e-12)?.sqrt()?;
@@ -377,7 +382,7 @@ fn frame_loss(net: &Vggt, b: &Batch, cfg: &LossConfig) -> Result<(Tensor, Terms)
     let depth = ((&dc + &dr)? + &dg)?;
     let point = ((&pc + &pr)? + &pg)?;
     let loss = (depth + (point * cfg.point_weight)?)?;
-    let s = |t: &Tensor| -> Result<f64> { Ok(f64::from(t.to_scalar::<f32>()?)) };
+    let s = scalar;
     let terms = Terms {
         depth_conf: s(&dc)?,
         depth_reg: s(&dr)?,
@@ -530,7 +535,7 @@ pub fn train(
             });
         }
         let loss = (loss_sum.expect("batch ≥ 1") / b as f64)?;
-        let loss_v = f64::from(loss.to_scalar::<f32>()?);
+        let loss_v = scalar(&loss)?;
         if !loss_v.is_finite() {
             return Err(Error::Invalid(format!(
                 "step {step}: the loss is {loss_v}; the last checkpoint in {} is intact",
@@ -623,7 +628,7 @@ fn validation_loss(net: &Vggt, set: &GeoSet, job: &VggtJob) -> Result<(f64, Term
     for f in set.frames.iter().step_by(step).take(n) {
         let b = batch(f, set, None)?;
         let (l, t) = frame_loss(net, &b, &job.loss)?;
-        sum += f64::from(l.detach().to_scalar::<f32>()?);
+        sum += scalar(&l.detach())?;
         terms.add(&t, 1.0 / n as f64);
     }
     Ok((sum / n as f64, terms))
@@ -663,6 +668,46 @@ fn write_weights_sidecar(weights: &Path, cfg: &VggtConfig, side: &Sidecar) -> Re
         &info_path(weights),
         &serde_json::to_vec_pretty(&info).expect("serialises"),
     )
+}
+
+/// Writes a run's EMA weights (from its checkpoint) to `out` as `dtype`, with the `.json` beside
+/// them: the file to ship (f16 halves it; the services and the evaluation load it as f32).
+pub fn export(run: &Path, out: &Path, dtype: DType) -> Result<WeightsInfo> {
+    let loaded = checkpoint::load(&run.join("checkpoint"), JOB)?;
+    let ipath = info_path(&run.join("teacher.safetensors"));
+    let info: WeightsInfo = serde_json::from_slice(&std::fs::read(&ipath).map_err(crate::io_err(&ipath))?)
+        .map_err(|e| Error::Checkpoint {
+            path: ipath.clone(),
+            why: format!("not a weights description: {e}"),
+        })?;
+    if info.step != loaded.sidecar.step {
+        return Err(Error::Checkpoint {
+            path: ipath,
+            why: format!(
+                "describes step {}, the checkpoint is at step {}",
+                info.step, loaded.sidecar.step
+            ),
+        });
+    }
+    let mut tensors = std::collections::HashMap::new();
+    for (k, t) in loaded.tensors() {
+        if let Some(name) = k.strip_prefix("ema.") {
+            tensors.insert(name.to_owned(), t.to_dtype(dtype)?);
+        }
+    }
+    let mut tmp = out.as_os_str().to_owned();
+    tmp.push(".partial");
+    let tmp = PathBuf::from(tmp);
+    if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(crate::io_err(dir))?;
+    }
+    candle_core::safetensors::save(&tensors, &tmp)?;
+    std::fs::rename(&tmp, out).map_err(crate::io_err(out))?;
+    write_atomic(
+        &info_path(out),
+        &serde_json::to_vec_pretty(&info).expect("serialises"),
+    )?;
+    Ok(info)
 }
 
 /// Loads exported teacher weights (architecture from the shapes, DPT taps from the `.json` beside
@@ -963,4 +1008,52 @@ pub fn markdown(r: &EvalReport) -> String {
         r.episodes.len()
     ));
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use r3dp_nn::gradcheck::{check, randn_f64, randn_var_f64};
+
+    /// The depth (C = 1) and point (C = 3) losses against central differences in f64, with a
+    /// partly invalid mask, at odd and even sizes; gradients w.r.t. prediction and confidence.
+    #[test]
+    fn regression_loss_gradients_match_finite_differences() {
+        let cfg = LossConfig::default();
+        for (s, h, w) in [(2usize, 5usize, 7usize), (1, 8, 6)] {
+            for c in [1usize, 3] {
+                let pred = randn_var_f64(1, &[s, h, w, c]);
+                let raw_conf = randn_var_f64(2, &[s, h, w]);
+                let gt = randn_f64(3, &[s, h, w, c]);
+                let mask: Vec<f64> = (0..s * h * w).map(|i| f64::from(i % 5 != 2)).collect();
+                let mask = Tensor::from_vec(mask, (s, h, w), &Device::Cpu).unwrap();
+                let f = |t: &[Tensor]| -> candle_core::Result<Tensor> {
+                    let conf = (t[1].exp()? + 1.0)?;
+                    let (a, b, g) = regression(&t[0], &gt, &conf, &mask, &cfg)
+                        .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+                    Tensor::stack(&[a, b, g], 0)
+                };
+                let rep = check(f, &[pred.clone(), raw_conf.clone()], 40).unwrap();
+                assert!(rep.max_rel_err < 1e-5, "{s}×{h}×{w}×{c}: {rep:?}");
+            }
+        }
+    }
+
+    /// The gradient term by hand on a 1×2×3 depth map: |Δ| along W and H over valid pairs,
+    /// divided by the valid pixels, at one scale.
+    #[test]
+    fn gradient_term_by_hand() {
+        let d = Tensor::new(&[[[0.0f64], [1.0], [3.0]], [[2.0], [2.0], [7.0]]], &Device::Cpu)
+            .unwrap()
+            .unsqueeze(0)
+            .unwrap();
+        let m = Tensor::new(&[[1.0f64, 1.0, 1.0], [1.0, 1.0, 0.0]], &Device::Cpu)
+            .unwrap()
+            .unsqueeze(0)
+            .unwrap();
+        let g = scalar(&gradient_loss(&d, &m, 1).unwrap()).unwrap();
+        // W: |1−0| + |3−1| + |2−2| (the pair with the invalid pixel is dropped) = 3;
+        // H: |2−0| + |2−1| (the invalid column is dropped) = 3; 5 valid pixels.
+        assert!((g - 6.0 / 5.0).abs() < 1e-12, "{g}");
+    }
 }

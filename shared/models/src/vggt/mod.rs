@@ -574,6 +574,47 @@ mod tests {
         }
     }
 
+    /// The point head (VGGT's `inv_log` points, `expp1` confidence) against central differences
+    /// in f64, through the whole network to the images, at an odd and an even patch grid; and
+    /// every point-head parameter gets a gradient.
+    #[test]
+    fn point_head_gradients_match_finite_differences() {
+        let cfg = Config {
+            point_head: true,
+            ..tiny()
+        };
+        let vm = VarMap::new();
+        let net = Vggt::new(&cfg, r3dp_nn::seeded_vars(5, &vm, DType::F64, &Device::Cpu)).unwrap();
+        let msg = |e: crate::Error| candle_core::Error::Msg(e.to_string());
+        for (gh, gw) in [(3, 5), (2, 2)] {
+            let (h, w) = (gh * 14, gw * 14);
+            let x = r3dp_nn::gradcheck::randn_var_f64(8, &[2, 3, h, w]);
+            let f = |t: &[Tensor]| -> candle_core::Result<Tensor> {
+                let out = net.forward_with_points(&t[0], &[]).map_err(msg)?;
+                let (p, c) = out.points.expect("point head");
+                Tensor::cat(&[p.flatten_all()?, c.flatten_all()?], 0)
+            };
+            let rep = r3dp_nn::gradcheck::check(f, std::slice::from_ref(&x), 10).unwrap();
+            assert!(rep.max_rel_err < 1e-4, "grid {gh}×{gw}: {rep:?}");
+            let out = net.forward_with_points(x.as_tensor(), &[]).unwrap();
+            let g = out.points.unwrap().0.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+            let missing: Vec<String> = vm
+                .data()
+                .lock()
+                .unwrap()
+                .iter()
+                .filter(|(k, v)| k.starts_with("point_head") && g.get(v).is_none())
+                .map(|(k, _)| k.clone())
+                .collect();
+            assert!(missing.is_empty(), "grid {gh}×{gw}: no gradient for {missing:?}");
+        }
+        // Without a point head, asking for points is a clear error.
+        let plain = Vggt::new(&tiny(), r3dp_nn::seeded_var_builder(1, DType::F32, &Device::Cpu)).unwrap();
+        let x = Tensor::zeros((1, 3, 28, 28), DType::F32, &Device::Cpu).unwrap();
+        let e = plain.forward_with_points(&x, &[]).err().unwrap().to_string();
+        assert!(e.contains("point_head"), "{e}");
+    }
+
     #[test]
     fn taps_beyond_the_model_are_rejected() {
         let cfg = Config {
