@@ -154,11 +154,6 @@ mod tests {
             assert!(runs_tfpnet(&p), "{mode:?} τ = {tau}");
         }
     }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
 
     /// Weights named by `[pipeline.models] vggt` are the ones the services run; a file of another
     /// architecture is refused, naming the tensors.
@@ -168,30 +163,55 @@ mod tests {
         let vm = candle_nn::VarMap::new();
         let mut cfg = vggt_config();
         cfg.point_head = true;
-        let trained = vggt::Vggt::new(&cfg, r3dp_nn::seeded_vars(99, &vm, DType::F32, &Device::Cpu)).unwrap();
+        let trained = vggt::Vggt::new(
+            &cfg,
+            r3dp_nn::seeded_vars(99, &vm, DType::F32, &Device::Cpu),
+        )
+        .unwrap();
         let path = dir.path().join("teacher.safetensors");
         vm.save(&path).unwrap();
         let mut p = Pipeline::default();
-        let x = Tensor::from_vec(r3dp_nn::init::randn_f32(1, 2 * 3 * 28 * 42), (2, 3, 28, 42), &Device::Cpu)
-            .unwrap()
-            .affine(0.2, 0.5)
-            .unwrap();
+        let x = Tensor::from_vec(
+            r3dp_nn::init::randn_f32(1, 2 * 3 * 28 * 42),
+            (2, 3, 28, 42),
+            &Device::Cpu,
+        )
+        .unwrap()
+        .affine(0.2, 0.5)
+        .unwrap();
         let seeded = vggt(&p).unwrap().forward(&x, &[]).unwrap().depth;
         p.models.vggt = Some(path.clone());
         let loaded = vggt(&p).unwrap().forward(&x, &[]).unwrap().depth;
         let want = trained.forward(&x, &[]).unwrap().depth;
-        let diff = |a: &Tensor, b: &Tensor| (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
-        assert_eq!(diff(&loaded, &want), 0.0);
-        assert!(diff(&loaded, &seeded) > 0.0);
+        let diff = |a: &Tensor, b: &Tensor| {
+            (a - b)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+        };
+        // `trained` holds tracked weights, so it runs the training kernels: equal up to rounding.
+        assert!(diff(&loaded, &want) < 1e-5, "{}", diff(&loaded, &want));
+        assert!(diff(&loaded, &seeded) > 1e-3);
         // Another width is refused, naming the tensors.
         let vm2 = candle_nn::VarMap::new();
         let mut small = vggt_config();
         small.dpt_features = 16;
-        vggt::Vggt::new(&small, r3dp_nn::seeded_vars(1, &vm2, DType::F32, &Device::Cpu)).unwrap();
+        vggt::Vggt::new(
+            &small,
+            r3dp_nn::seeded_vars(1, &vm2, DType::F32, &Device::Cpu),
+        )
+        .unwrap();
         let bad = dir.path().join("other.safetensors");
         vm2.save(&bad).unwrap();
         p.models.vggt = Some(bad);
         let e = format!("{:#}", vggt(&p).err().unwrap());
-        assert!(e.contains("depth_head.scratch") && e.contains("other.safetensors"), "{e}");
+        assert!(
+            e.contains("depth_head.scratch") && e.contains("other.safetensors"),
+            "{e}"
+        );
     }
 }

@@ -29,7 +29,8 @@ pub struct RunArgs {
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// DPT tap layers, four of them: `--taps 4 11 17 23` or `--taps 4,11,17,23` (default: the
-    /// preset's; 4,11,17,23 for checkpoints).
+    /// preset's; for checkpoints those in the `.json` that `r3dp train export` writes beside them,
+    /// else 4,11,17,23).
     #[arg(long, value_delimiter = ',', num_args = 1..=4)]
     taps: Option<Vec<usize>>,
     /// Input safetensors with key `images`: [S, 3, H, W] f32 in [0, 1], H and W multiples of 14.
@@ -117,12 +118,29 @@ fn dpt_taps(taps: Option<&[usize]>) -> Result<Option<[usize; 4]>> {
     .transpose()
 }
 
+/// The DPT taps recorded beside weights that `r3dp train export` wrote (`<weights>.json`).
+fn trained_taps(weights: &Path) -> Result<Option<[usize; 4]>> {
+    let info = weights.with_extension("json");
+    if !info.is_file() {
+        return Ok(None);
+    }
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&info)?)
+        .with_context(|| format!("{}: not a weights description", info.display()))?;
+    let taps: [usize; 4] = serde_json::from_value(v["dpt_taps"].clone())
+        .with_context(|| format!("{}: dpt_taps is not four layer ids", info.display()))?;
+    Ok(Some(taps))
+}
+
 /// Loads the checkpoint (architecture from its shapes) or builds the preset with random weights.
 fn model(a: &RunArgs, taps: Option<[usize; 4]>) -> Result<Vggt> {
     match &a.weights {
         Some(path) => {
             let (st, shapes) = checkpoint::shapes(path)?;
-            let cfg = Config::from_shapes(&shapes, taps.unwrap_or([4, 11, 17, 23]))?;
+            let taps = match taps {
+                Some(t) => t,
+                None => trained_taps(path)?.unwrap_or([4, 11, 17, 23]),
+            };
+            let cfg = Config::from_shapes(&shapes, taps)?;
             let (m, skipped) = checkpoint::load(
                 path,
                 st,

@@ -354,7 +354,9 @@ pub fn conv2d(
         x.conv2d(&w.contiguous()?, padding, stride, 1, 1)?
     };
     match bias {
-        Some(bias) if tracked && crate::kernels() == crate::Kernels::R3dp => add_channel_bias(&y, bias),
+        Some(bias) if tracked && crate::kernels() == crate::Kernels::R3dp => {
+            add_channel_bias(&y, bias)
+        }
         Some(bias) => y.broadcast_add(&bias.reshape((1, c_out, 1, 1))?),
         None => Ok(y),
     }
@@ -605,15 +607,23 @@ impl CustomOp2 for ChannelBias {
         "r3dp-channel-bias"
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
         fn run<T: Real>(x: &[T], b: &[T], c: usize, plane: usize) -> Vec<T> {
             let mut y = x.to_vec();
-            y.par_chunks_mut(plane.max(1)).enumerate().for_each(|(i, p)| {
-                let v = b[i % c];
-                for o in p {
-                    *o = *o + v;
-                }
-            });
+            y.par_chunks_mut(plane.max(1))
+                .enumerate()
+                .for_each(|(i, p)| {
+                    let v = b[i % c];
+                    for o in p {
+                        *o = *o + v;
+                    }
+                });
             y
         }
         let (_, c, plane) = ncp(l1);
@@ -621,7 +631,13 @@ impl CustomOp2 for ChannelBias {
         Ok((out, l1.shape().clone()))
     }
 
-    fn bwd(&self, _x: &Tensor, _b: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+    fn bwd(
+        &self,
+        _x: &Tensor,
+        _b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let gb = grad.contiguous()?.apply_op1_no_bwd(&ChannelSum)?;
         Ok((Some(grad.clone()), Some(gb)))
     }
@@ -658,7 +674,14 @@ mod tests {
     fn channel_bias_matches_broadcast_add_and_its_gradient() {
         use crate::gradcheck::randn_f64;
         use candle_core::Var;
-        let max = |t: Tensor| t.abs().unwrap().max_all().unwrap().to_scalar::<f64>().unwrap();
+        let max = |t: Tensor| {
+            t.abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f64>()
+                .unwrap()
+        };
         for shape in [[2usize, 3, 5, 7], [1, 4, 6, 8]] {
             let x = Var::from_tensor(&randn_f64(1, &shape)).unwrap();
             let b = Var::from_tensor(&randn_f64(2, &[shape[1]])).unwrap();
@@ -668,9 +691,17 @@ mod tests {
             let theirs = x.as_tensor().broadcast_add(&bias).unwrap();
             assert!(max((&ours - &theirs).unwrap()) < 1e-12, "{shape:?}");
             let ga = (ours * &r).unwrap().sum_all().unwrap().backward().unwrap();
-            let gb = (theirs * &r).unwrap().sum_all().unwrap().backward().unwrap();
+            let gb = (theirs * &r)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
             for v in [&x, &b] {
-                let (p, q) = (ga.get(v.as_tensor()).unwrap(), gb.get(v.as_tensor()).unwrap());
+                let (p, q) = (
+                    ga.get(v.as_tensor()).unwrap(),
+                    gb.get(v.as_tensor()).unwrap(),
+                );
                 assert!(max((p - q).unwrap()) < 1e-9, "{shape:?}: gradients differ");
             }
         }

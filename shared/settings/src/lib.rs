@@ -673,7 +673,8 @@ mod tests {
     #[test]
     fn vggt_weights_are_resolved_and_must_exist() {
         let dir = tempfile::tempdir().unwrap();
-        let mut p = Pipeline::from_toml("[pipeline.models]\nvggt = \"teacher.safetensors\"\n").unwrap();
+        let mut p =
+            Pipeline::from_toml("[pipeline.models]\nvggt = \"teacher.safetensors\"\n").unwrap();
         p.resolve_paths(dir.path());
         assert!(p.models.vggt.as_ref().unwrap().is_absolute());
         let e = p.validate().unwrap_err();

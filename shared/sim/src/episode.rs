@@ -153,7 +153,11 @@ pub fn record(
         w.write(frames, t, &msg)?;
         let d: Vec<u8> = views
             .iter()
-            .flat_map(|v| v.depth.iter().flat_map(|&m| quantize_depth(m).to_le_bytes()))
+            .flat_map(|v| {
+                v.depth
+                    .iter()
+                    .flat_map(|&m| quantize_depth(m).to_le_bytes())
+            })
             .collect();
         w.write(depth, t, &d)?;
         let m: Vec<u8> = views.iter().flat_map(|v| v.ids.iter().copied()).collect();

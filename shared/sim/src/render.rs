@@ -200,7 +200,10 @@ impl Renderer {
         if vary_light {
             use rand::{Rng, SeedableRng};
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x4c49_4748_5400_0000);
-            let (x, y) = (rng.random_range(-0.8f32..0.8), rng.random_range(-0.8f32..0.8));
+            let (x, y) = (
+                rng.random_range(-0.8f32..0.8),
+                rng.random_range(-0.8f32..0.8),
+            );
             r.light = Vec3::new(x, y, 1.0).normalize();
             r.ambient = rng.random_range(0.25f32..0.5);
         }

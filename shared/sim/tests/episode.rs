@@ -12,7 +12,10 @@ fn an_episode_reads_back_bit_exact() {
     let ep = Episode::read(&path).unwrap();
     assert_eq!(ep.meta, meta);
     assert_eq!(ep.frames.len() as u32, meta.steps + 1);
-    assert_eq!((ep.depth.len(), ep.ids.len()), (ep.frames.len(), ep.frames.len()));
+    assert_eq!(
+        (ep.depth.len(), ep.ids.len()),
+        (ep.frames.len(), ep.frames.len())
+    );
     assert!(!meta.vary_light);
 
     // The same episode simulated again gives the same bytes, frame by frame.
@@ -106,7 +109,11 @@ fn truncated_or_foreign_files_are_clear_errors() {
 fn depth_quantisation_and_the_seeded_light() {
     assert_eq!(episode::quantize_depth(0.0), 0);
     assert_eq!(episode::quantize_depth(0.81234), 8123);
-    assert_eq!(episode::quantize_depth(7.0), 0, "beyond 6.5535 m is invalid, not clamped");
+    assert_eq!(
+        episode::quantize_depth(7.0),
+        0,
+        "beyond 6.5535 m is invalid, not clamped"
+    );
     assert_eq!(episode::quantize_depth(f32::NAN), 0);
     let config = EnvConfig {
         width: 56,
@@ -117,7 +124,15 @@ fn depth_quantisation_and_the_seeded_light() {
     let a = Env::new(Task::PickPlace, 4, config).unwrap();
     let b = Env::new(Task::PickPlace, 4, config).unwrap();
     let c = Env::new(Task::PickPlace, 5, config).unwrap();
-    let fixed = Env::new(Task::PickPlace, 4, EnvConfig { vary_light: false, ..config }).unwrap();
+    let fixed = Env::new(
+        Task::PickPlace,
+        4,
+        EnvConfig {
+            vary_light: false,
+            ..config
+        },
+    )
+    .unwrap();
     assert_eq!(a.render(), b.render(), "the light is seeded");
     assert_ne!(a.renderer.light, c.renderer.light);
     assert_ne!(a.render()[0].rgb, fixed.render()[0].rgb);

@@ -82,9 +82,10 @@ pub fn save(dir: &Path, sidecar: &Sidecar, opt: &AdamW, ema: &Ema) -> Result<()>
 /// Reads a run directory's sidecar, checking that it belongs to `job`.
 pub fn read_sidecar(dir: &Path, job: &str) -> Result<Sidecar> {
     let path = dir.join(SIDECAR);
-    let text = std::fs::read_to_string(&path).map_err(|e| bad(&path, format!("cannot read: {e}")))?;
-    let side: Sidecar =
-        serde_json::from_str(&text).map_err(|e| bad(&path, format!("not a checkpoint sidecar: {e}")))?;
+    let text =
+        std::fs::read_to_string(&path).map_err(|e| bad(&path, format!("cannot read: {e}")))?;
+    let side: Sidecar = serde_json::from_str(&text)
+        .map_err(|e| bad(&path, format!("not a checkpoint sidecar: {e}")))?;
     if side.job != job {
         return Err(bad(
             &path,

@@ -126,10 +126,14 @@ pub fn load_geo(files: &[PathBuf], split: Split, modulo: u64, stride: usize) -> 
                 ),
             });
         }
-        s.episodes.push((ep.meta.task.name().to_owned(), ep.meta.seed));
+        s.episodes
+            .push((ep.meta.task.name().to_owned(), ep.meta.seed));
         let px = v * 3 * h * w;
-        for (i, ((_, hdr, payload), (depth, ids))) in
-            ep.frames.iter().zip(ep.depth.iter().zip(&ep.ids)).enumerate()
+        for (i, ((_, hdr, payload), (depth, ids))) in ep
+            .frames
+            .iter()
+            .zip(ep.depth.iter().zip(&ep.ids))
+            .enumerate()
         {
             if i % stride != 0 {
                 continue;
@@ -173,7 +177,11 @@ impl GeoFrame {
                     if d <= 0.0 {
                         continue;
                     }
-                    let pc = [(x as f64 + 0.5 - cx) / fx * d, (y as f64 + 0.5 - cy) / fy * d, d];
+                    let pc = [
+                        (x as f64 + 0.5 - cx) / fx * d,
+                        (y as f64 + 0.5 - cy) / fy * d,
+                        d,
+                    ];
                     // World point: R_cwᵀ (p_c − t_cw).
                     let q = [pc[0] - t[3], pc[1] - t[7], pc[2] - t[11]];
                     let pw = [
@@ -224,12 +232,24 @@ impl ColorJitter {
         if !rng.random_bool(self.probability.clamp(0.0, 1.0)) {
             return x;
         }
-        let mut factor = |j: f32| if j > 0.0 { rng.random_range(1.0 - j..1.0 + j).max(0.0) } else { 1.0 };
-        let (b, c, s) = (factor(self.brightness), factor(self.contrast), factor(self.saturation));
+        let mut factor = |j: f32| {
+            if j > 0.0 {
+                rng.random_range(1.0 - j..1.0 + j).max(0.0)
+            } else {
+                1.0
+            }
+        };
+        let (b, c, s) = (
+            factor(self.brightness),
+            factor(self.contrast),
+            factor(self.saturation),
+        );
         let plane = x.len() / (3 * views.max(1));
         for v in 0..views {
             let img = &mut x[v * 3 * plane..(v + 1) * 3 * plane];
-            let gray = |img: &[f32], i: usize| 0.299 * img[i] + 0.587 * img[plane + i] + 0.114 * img[2 * plane + i];
+            let gray = |img: &[f32], i: usize| {
+                0.299 * img[i] + 0.587 * img[plane + i] + 0.114 * img[2 * plane + i]
+            };
             for p in img.iter_mut() {
                 *p = (*p * b).clamp(0.0, 1.0);
             }

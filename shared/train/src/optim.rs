@@ -134,7 +134,11 @@ impl AdamW {
 /// Scales the gradients of `params` so that their global L2 norm is at most `max_norm`
 /// (PyTorch's `clip_grad_norm_`: coefficient `max_norm / (norm + 1e-6)`, capped at 1). Returns the
 /// norm before clipping.
-pub fn clip_grad_norm(grads: &mut GradStore, params: &[(String, Var)], max_norm: f64) -> Result<f64> {
+pub fn clip_grad_norm(
+    grads: &mut GradStore,
+    params: &[(String, Var)],
+    max_norm: f64,
+) -> Result<f64> {
     let mut sq = 0.0f64;
     for (_, p) in params {
         if let Some(g) = grads.get(p.as_tensor()) {
@@ -175,7 +179,8 @@ impl Cosine {
         let m = if step < self.warmup {
             step as f64 / self.warmup.max(1) as f64
         } else {
-            let p = (step - self.warmup) as f64 / (self.total.saturating_sub(self.warmup)).max(1) as f64;
+            let p = (step - self.warmup) as f64
+                / (self.total.saturating_sub(self.warmup)).max(1) as f64;
             (0.5 * (1.0 + (std::f64::consts::PI * p).cos())).max(0.0)
         };
         self.peak_lr * m
@@ -257,8 +262,14 @@ impl Ema {
     }
 
     /// The averaged weights, named as `params`.
-    pub fn weights<'a>(&'a self, params: &'a [(String, Var)]) -> impl Iterator<Item = (&'a str, &'a Tensor)> {
-        params.iter().zip(&self.shadow).map(|((n, _), t)| (n.as_str(), t))
+    pub fn weights<'a>(
+        &'a self,
+        params: &'a [(String, Var)],
+    ) -> impl Iterator<Item = (&'a str, &'a Tensor)> {
+        params
+            .iter()
+            .zip(&self.shadow)
+            .map(|((n, _), t)| (n.as_str(), t))
     }
 
     /// Restores the averaged weights (`ema.<name>`) and the update count.
@@ -329,15 +340,24 @@ mod tests {
             }
             let got = vals(&p[0].1);
             for j in 0..2 {
-                assert!((f64::from(got[j]) - expect[j]).abs() < 1e-6, "step {t}: {got:?} vs {expect:?}");
+                assert!(
+                    (f64::from(got[j]) - expect[j]).abs() < 1e-6,
+                    "step {t}: {got:?} vs {expect:?}"
+                );
             }
         }
         // The first step by hand: m̂ = g and v̂ = g², so it moves each weight by lr·sign(g) after the
         // decay; the second, with m̂ = g and v̂ = g² again (constant g), by the same rule.
         let first = [1.0 * (1.0 - 0.01) - 0.1, -2.0 * (1.0 - 0.01) + 0.1];
-        let second = [first[0] * (1.0 - 0.005) - 0.05, first[1] * (1.0 - 0.005) + 0.05];
+        let second = [
+            first[0] * (1.0 - 0.005) - 0.05,
+            first[1] * (1.0 - 0.005) + 0.05,
+        ];
         for j in 0..2 {
-            assert!((expect[j] - second[j]).abs() < 1e-6, "{expect:?} vs {second:?}");
+            assert!(
+                (expect[j] - second[j]).abs() < 1e-6,
+                "{expect:?} vs {second:?}"
+            );
         }
         assert_eq!(opt.steps(), 2);
         // The moments hold no op graph (they would chain every step's graph to the next).
@@ -389,7 +409,9 @@ mod tests {
         assert!((s.lr(5) - 5e-4).abs() < 1e-15);
         assert!((s.lr(10) - 1e-3).abs() < 1e-15);
         assert!((s.lr(60) - 5e-4).abs() < 1e-12, "half-way: cos(π/2) = 0");
-        assert!((s.lr(35) - 1e-3 * 0.5 * (1.0 + (std::f64::consts::PI * 0.25).cos())).abs() < 1e-15);
+        assert!(
+            (s.lr(35) - 1e-3 * 0.5 * (1.0 + (std::f64::consts::PI * 0.25).cos())).abs() < 1e-15
+        );
         assert!(s.lr(110).abs() < 1e-15 && s.lr(500) >= 0.0);
     }
 
@@ -399,7 +421,11 @@ mod tests {
         assert_eq!(c.decay(0), 0.0);
         assert_eq!(c.decay(1), 0.0);
         for (step, want) in [(2u64, 0.405), (10, 0.822), (100, 0.968), (10_000, 0.999)] {
-            assert!((c.decay(step) - want).abs() < 1e-3, "{step}: {}", c.decay(step));
+            assert!(
+                (c.decay(step) - want).abs() < 1e-3,
+                "{step}: {}",
+                c.decay(step)
+            );
         }
         assert_eq!(c.decay(10_000_000), 0.9999);
     }
@@ -410,7 +436,9 @@ mod tests {
         let mut ema = Ema::new(&p, EmaConfig::default()).unwrap();
         let mut expect = 1.0f64;
         for (k, x) in [2.0f32, 4.0, 8.0, 16.0].into_iter().enumerate() {
-            p[0].1.set(&Tensor::new(&[x], &Device::Cpu).unwrap()).unwrap();
+            p[0].1
+                .set(&Tensor::new(&[x], &Device::Cpu).unwrap())
+                .unwrap();
             ema.update(&p).unwrap();
             let d = EmaConfig::default().decay(k as u64);
             expect = d * expect + (1.0 - d) * f64::from(x);

@@ -74,11 +74,23 @@ impl RunLog {
         for (i, line) in lines.enumerate() {
             let f: Vec<&str> = line.split(',').collect();
             if f.len() != FIXED.len() + self.terms.len() {
-                return Err(bad(i + 2, format!("{} fields, expected {}", f.len(), FIXED.len() + self.terms.len())));
+                return Err(bad(
+                    i + 2,
+                    format!(
+                        "{} fields, expected {}",
+                        f.len(),
+                        FIXED.len() + self.terms.len()
+                    ),
+                ));
             }
-            let num = |s: &str| s.parse::<f64>().map_err(|_| bad(i + 2, format!("{s:?} is not a number")));
+            let num = |s: &str| {
+                s.parse::<f64>()
+                    .map_err(|_| bad(i + 2, format!("{s:?} is not a number")))
+            };
             rows.push(Row {
-                step: f[0].parse().map_err(|_| bad(i + 2, format!("step {:?}", f[0])))?,
+                step: f[0]
+                    .parse()
+                    .map_err(|_| bad(i + 2, format!("step {:?}", f[0])))?,
                 split: f[1].to_owned(),
                 loss: num(f[2])?,
                 lr: num(f[3])?,
@@ -133,13 +145,18 @@ impl RunLog {
             return Ok(());
         }
         let (lo, hi) = if y_max > y_min {
-            (y_min - 0.05 * (y_max - y_min), y_max + 0.05 * (y_max - y_min))
+            (
+                y_min - 0.05 * (y_max - y_min),
+                y_max + 0.05 * (y_max - y_min),
+            )
         } else {
             (y_min - 1.0, y_max + 1.0)
         };
         {
             let root = SVGBackend::new(&tmp, (720, 420)).into_drawing_area();
-            let e = |e: DrawingAreaErrorKind<_>| Error::Invalid(format!("drawing {}: {e:?}", path.display()));
+            let e = |e: DrawingAreaErrorKind<_>| {
+                Error::Invalid(format!("drawing {}: {e:?}", path.display()))
+            };
             root.fill(&WHITE).map_err(e)?;
             let mut chart = ChartBuilder::on(&root)
                 .caption("loss", ("sans-serif", 18))
@@ -161,12 +178,16 @@ impl RunLog {
                 .draw_series(LineSeries::new(train, blue.stroke_width(1)))
                 .map_err(e)?
                 .label("train")
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], blue.stroke_width(2)));
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 18, y)], blue.stroke_width(2))
+                });
             chart
                 .draw_series(LineSeries::new(val, orange.stroke_width(2)))
                 .map_err(e)?
                 .label("validation")
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], orange.stroke_width(2)));
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 18, y)], orange.stroke_width(2))
+                });
             chart
                 .configure_series_labels()
                 .background_style(WHITE.mix(0.8))
@@ -209,7 +230,10 @@ mod tests {
         assert_eq!(steps, vec![10, 20, 20]);
         assert_eq!(log.rows()[0], row(10, "train", 0.1));
         // A log of another job's columns is refused, naming the file and line.
-        let e = RunLog::new(dir.path(), &["points"], Some(20)).err().unwrap().to_string();
+        let e = RunLog::new(dir.path(), &["points"], Some(20))
+            .err()
+            .unwrap()
+            .to_string();
         assert!(e.contains("metrics.csv") && e.contains("line 1"), "{e}");
     }
 }

@@ -184,7 +184,10 @@ impl VggtJob {
         };
         let job: Self = toml::from_str(text).map_err(|e| bad(e.to_string()))?;
         if job.job != JOB {
-            return Err(bad(format!("job = {:?}, this is the {JOB:?} trainer", job.job)));
+            return Err(bad(format!(
+                "job = {:?}, this is the {JOB:?} trainer",
+                job.job
+            )));
         }
         if job.optim.steps == 0 || job.optim.batch == 0 {
             return Err(bad("optim.steps and optim.batch must be at least 1".into()));
@@ -427,7 +430,10 @@ pub struct Summary {
 /// Builds the teacher with seeded initial weights; its parameters by name.
 pub fn build(cfg: &VggtConfig, seed: u64) -> Result<(Vggt, Vec<(String, Var)>)> {
     let vm = VarMap::new();
-    let net = Vggt::new(cfg, r3dp_nn::seeded_vars(seed, &vm, DType::F32, &Device::Cpu))?;
+    let net = Vggt::new(
+        cfg,
+        r3dp_nn::seeded_vars(seed, &vm, DType::F32, &Device::Cpu),
+    )?;
     let params = vm
         .data()
         .lock()
@@ -478,9 +484,17 @@ pub fn train(
                 why: format!(
                     "was made with {} (data {}); this run has {} (data {}) — resume with the same \
                      config and episodes, or start a new --out",
-                    if old.config == config_text { "this config" } else { "another config" },
+                    if old.config == config_text {
+                        "this config"
+                    } else {
+                        "another config"
+                    },
                     old.data_hash,
-                    if old.config == config_text { "the same config" } else { "a different config" },
+                    if old.config == config_text {
+                        "the same config"
+                    } else {
+                        "a different config"
+                    },
                     data_hash
                 ),
             });
@@ -505,7 +519,9 @@ pub fn train(
         total: job.optim.steps,
     };
     let mut shuffler = Shuffler::new(job.seed, train_set.frames.len());
-    let end = opts.stop_after.map_or(job.optim.steps, |s| s.min(job.optim.steps));
+    let end = opts
+        .stop_after
+        .map_or(job.optim.steps, |s| s.min(job.optim.steps));
     let weights = out.join("teacher.safetensors");
     let mut last_ckpt = Instant::now();
     let mut window = (Instant::now(), 0u64);
@@ -584,7 +600,8 @@ pub fn train(
             acc = (0.0, Terms::default(), 0, 0.0);
             window = (Instant::now(), 0);
         }
-        let validate = side.step % job.log.validate_every.max(1) == 0 || side.step == job.optim.steps;
+        let validate =
+            side.step % job.log.validate_every.max(1) == 0 || side.step == job.optim.steps;
         if validate && let Some(vs) = &val_set {
             let (l, t) = validation_loss(&net, vs, job)?;
             last_val = Some(l);
@@ -675,11 +692,13 @@ fn write_weights_sidecar(weights: &Path, cfg: &VggtConfig, side: &Sidecar) -> Re
 pub fn export(run: &Path, out: &Path, dtype: DType) -> Result<WeightsInfo> {
     let loaded = checkpoint::load(&run.join("checkpoint"), JOB)?;
     let ipath = info_path(&run.join("teacher.safetensors"));
-    let info: WeightsInfo = serde_json::from_slice(&std::fs::read(&ipath).map_err(crate::io_err(&ipath))?)
-        .map_err(|e| Error::Checkpoint {
-            path: ipath.clone(),
-            why: format!("not a weights description: {e}"),
-        })?;
+    let info: WeightsInfo = serde_json::from_slice(
+        &std::fs::read(&ipath).map_err(crate::io_err(&ipath))?,
+    )
+    .map_err(|e| Error::Checkpoint {
+        path: ipath.clone(),
+        why: format!("not a weights description: {e}"),
+    })?;
     if info.step != loaded.sidecar.step {
         return Err(Error::Checkpoint {
             path: ipath,
@@ -816,7 +835,13 @@ pub fn mean_depth(set: &GeoSet) -> Vec<f32> {
     }
     sum.iter()
         .zip(&cnt)
-        .map(|(&s, &c)| if c > 0 { (s / f64::from(c)) as f32 } else { 0.0 })
+        .map(|(&s, &c)| {
+            if c > 0 {
+                (s / f64::from(c)) as f32
+            } else {
+                0.0
+            }
+        })
         .collect()
 }
 
@@ -862,11 +887,16 @@ pub fn evaluate(
     if (eval.views, eval.height, eval.width) != (train.views, train.height, train.width) {
         return Err(Error::Data {
             path: eval_files[0].clone(),
-            why: "the evaluation episodes' views or resolution differ from the training ones".into(),
+            why: "the evaluation episodes' views or resolution differ from the training ones"
+                .into(),
         });
     }
     let _ = info;
-    let names = ["trained teacher", "per-pixel mean depth (train set)", "random weights"];
+    let names = [
+        "trained teacher",
+        "per-pixel mean depth (train set)",
+        "random weights",
+    ];
     let mut acc = [[Acc::default(); 2]; 3];
     let (v, h, w) = (eval.views, eval.height, eval.width);
     let mut pictures = 0usize;
@@ -902,7 +932,10 @@ pub fn evaluate(
             && pictures < n
             && fi % pic_every == 0
         {
-            let path = dir.join(format!("{}-{:04}-f{:03}.png", f.task, f.episode_seed, f.frame));
+            let path = dir.join(format!(
+                "{}-{:04}-f{:03}.png",
+                f.task, f.episode_seed, f.frame
+            ));
             depth_strip(&path, f, &preds[0].0, &mean, v, h, w)?;
             pictures += 1;
         }
@@ -929,7 +962,8 @@ pub fn evaluate(
 /// A perceptual colour ramp (a compact approximation of "turbo"), `t` in [0, 1].
 pub fn colour(t: f32) -> [u8; 3] {
     let t = t.clamp(0.0, 1.0);
-    let r = (34.61 + t * (1172.33 - t * (10793.56 - t * (33300.12 - t * (38394.49 - t * 14825.05)))))
+    let r = (34.61
+        + t * (1172.33 - t * (10793.56 - t * (33300.12 - t * (38394.49 - t * 14825.05)))))
         .clamp(0.0, 255.0);
     let g = (23.31 + t * (557.33 + t * (1225.33 - t * (3574.96 - t * (1073.77 + t * 707.56)))))
         .clamp(0.0, 255.0);
@@ -998,10 +1032,18 @@ pub fn markdown(r: &EvalReport) -> String {
     for (name, m) in &r.methods {
         s.push_str(&format!(
             "| {name} | {:.4} | {:.3} | {:.1} | {:.4} | {:.3} | {:.1} |\n",
-            m.all.abs_rel, m.all.delta_1_25, m.all.point_mm, m.objects.abs_rel, m.objects.delta_1_25, m.objects.point_mm
+            m.all.abs_rel,
+            m.all.delta_1_25,
+            m.all.point_mm,
+            m.objects.abs_rel,
+            m.objects.delta_1_25,
+            m.objects.point_mm
         ));
     }
-    let (all, obj) = r.methods.first().map_or((0, 0), |(_, m)| (m.all.pixels, m.objects.pixels));
+    let (all, obj) = r
+        .methods
+        .first()
+        .map_or((0, 0), |(_, m)| (m.all.pixels, m.objects.pixels));
     s.push_str(&format!(
         "\n{} frames of {} episodes; {all} valid pixels, {obj} object pixels (blocks and grippers).\n",
         r.frames,
@@ -1043,10 +1085,13 @@ mod tests {
     /// divided by the valid pixels, at one scale.
     #[test]
     fn gradient_term_by_hand() {
-        let d = Tensor::new(&[[[0.0f64], [1.0], [3.0]], [[2.0], [2.0], [7.0]]], &Device::Cpu)
-            .unwrap()
-            .unsqueeze(0)
-            .unwrap();
+        let d = Tensor::new(
+            &[[[0.0f64], [1.0], [3.0]], [[2.0], [2.0], [7.0]]],
+            &Device::Cpu,
+        )
+        .unwrap()
+        .unsqueeze(0)
+        .unwrap();
         let m = Tensor::new(&[[1.0f64, 1.0, 1.0], [1.0, 1.0, 0.0]], &Device::Cpu)
             .unwrap()
             .unsqueeze(0)

@@ -109,9 +109,14 @@ fn resume_is_bit_identical() {
         tensors(&b.path().join("checkpoint").join(checkpoint::TENSORS)),
     );
     assert_eq!(ta.len(), tb.len());
-    assert!(ta.keys().any(|k| k.starts_with("adam.m.")) && ta.keys().any(|k| k.starts_with("ema.")));
+    assert!(
+        ta.keys().any(|k| k.starts_with("adam.m.")) && ta.keys().any(|k| k.starts_with("ema."))
+    );
     for (k, v) in &ta {
-        assert!(tb[k] == *v, "{k} differs between 8 steps and 4 + resume + 4");
+        assert!(
+            tb[k] == *v,
+            "{k} differs between 8 steps and 4 + resume + 4"
+        );
     }
     // The log of the resumed run is the uninterrupted one's (less the timing column).
     let rows = |d: &Path| -> Vec<String> {
@@ -167,15 +172,25 @@ fn bad_checkpoints_are_refused_and_nothing_is_overwritten() {
     let mut other = job(3, 1);
     other.optim.peak_lr = 1e-4;
     let e = err(&other);
-    assert!(e.contains("another config") && e.contains("checkpoint.json"), "{e}");
+    assert!(
+        e.contains("another config") && e.contains("checkpoint.json"),
+        "{e}"
+    );
     assert_eq!(snapshot(), before, "nothing was overwritten");
 
     // Wrong job in the sidecar.
     let side = ck.join(checkpoint::SIDECAR);
     let text = std::fs::read_to_string(&side).unwrap();
-    std::fs::write(&side, text.replace("\"job\": \"vggt\"", "\"job\": \"tfpnet\"")).unwrap();
+    std::fs::write(
+        &side,
+        text.replace("\"job\": \"vggt\"", "\"job\": \"tfpnet\""),
+    )
+    .unwrap();
     let e = err(&j);
-    assert!(e.contains("\"tfpnet\" checkpoint") && e.contains("checkpoint.json"), "{e}");
+    assert!(
+        e.contains("\"tfpnet\" checkpoint") && e.contains("checkpoint.json"),
+        "{e}"
+    );
     std::fs::write(&side, &text).unwrap();
 
     // A truncated tensor file.
@@ -184,7 +199,10 @@ fn bad_checkpoints_are_refused_and_nothing_is_overwritten() {
     std::fs::write(&tensors, &full[..full.len() / 2]).unwrap();
     let before = snapshot();
     let e = err(&j);
-    assert!(e.contains("checkpoint.safetensors") && e.contains("truncated"), "{e}");
+    assert!(
+        e.contains("checkpoint.safetensors") && e.contains("truncated"),
+        "{e}"
+    );
     assert!(e.contains("nothing was overwritten"), "{e}");
     assert_eq!(snapshot(), before);
     std::fs::write(&tensors, &full).unwrap();
@@ -200,7 +218,10 @@ fn bad_checkpoints_are_refused_and_nothing_is_overwritten() {
         .err()
         .unwrap()
         .to_string();
-    assert!(e.contains("model.depth_head.") && e.contains("expects"), "{e}");
+    assert!(
+        e.contains("model.depth_head.") && e.contains("expects"),
+        "{e}"
+    );
 
     // And the intact checkpoint still resumes.
     let mut longer = j.clone();
@@ -215,10 +236,19 @@ fn configs_reject_unknown_keys_and_other_jobs() {
         .err()
         .unwrap()
         .to_string();
-    assert!(e.contains("x.toml") && e.contains("unknown field") && e.contains("step"), "{e}");
-    let e = VggtJob::parse(p, "job = \"policy\"\n").err().unwrap().to_string();
+    assert!(
+        e.contains("x.toml") && e.contains("unknown field") && e.contains("step"),
+        "{e}"
+    );
+    let e = VggtJob::parse(p, "job = \"policy\"\n")
+        .err()
+        .unwrap()
+        .to_string();
     assert!(e.contains("\"policy\""), "{e}");
-    let e = VggtJob::parse(p, "[model]\npreset = \"huge\"\n").err().unwrap().to_string();
+    let e = VggtJob::parse(p, "[model]\npreset = \"huge\"\n")
+        .err()
+        .unwrap()
+        .to_string();
     assert!(e.contains("huge") && e.contains("cpu-small"), "{e}");
     // The shipped config parses.
     let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/train/vggt.toml");

@@ -595,9 +595,20 @@ mod tests {
                 Tensor::cat(&[p.flatten_all()?, c.flatten_all()?], 0)
             };
             let rep = r3dp_nn::gradcheck::check(f, std::slice::from_ref(&x), 10).unwrap();
-            assert!(rep.max_rel_err < 1e-4, "grid {gh}×{gw}: {rep:?}");
+            // 2e-3, not 1e-5: the difference quotient straddles the ReLU kinks of the DPT's
+            // residual units at some positions; a wrong backward is off by O(1).
+            assert!(rep.max_rel_err < 2e-3, "grid {gh}×{gw}: {rep:?}");
             let out = net.forward_with_points(x.as_tensor(), &[]).unwrap();
-            let g = out.points.unwrap().0.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+            let g = out
+                .points
+                .unwrap()
+                .0
+                .sqr()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
             let missing: Vec<String> = vm
                 .data()
                 .lock()
@@ -606,12 +617,23 @@ mod tests {
                 .filter(|(k, v)| k.starts_with("point_head") && g.get(v).is_none())
                 .map(|(k, _)| k.clone())
                 .collect();
-            assert!(missing.is_empty(), "grid {gh}×{gw}: no gradient for {missing:?}");
+            assert!(
+                missing.is_empty(),
+                "grid {gh}×{gw}: no gradient for {missing:?}"
+            );
         }
         // Without a point head, asking for points is a clear error.
-        let plain = Vggt::new(&tiny(), r3dp_nn::seeded_var_builder(1, DType::F32, &Device::Cpu)).unwrap();
+        let plain = Vggt::new(
+            &tiny(),
+            r3dp_nn::seeded_var_builder(1, DType::F32, &Device::Cpu),
+        )
+        .unwrap();
         let x = Tensor::zeros((1, 3, 28, 28), DType::F32, &Device::Cpu).unwrap();
-        let e = plain.forward_with_points(&x, &[]).err().unwrap().to_string();
+        let e = plain
+            .forward_with_points(&x, &[])
+            .err()
+            .unwrap()
+            .to_string();
         assert!(e.contains("point_head"), "{e}");
     }
 
