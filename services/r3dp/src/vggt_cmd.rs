@@ -5,6 +5,7 @@ use anyhow::{Context, Result, bail, ensure};
 use candle_core::{DType, Device, Tensor};
 use r3dp_models::checkpoint;
 use r3dp_models::vggt::{Config, PATCH_START_IDX, Vggt};
+use r3dp_train::teacher::colour;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
@@ -180,15 +181,6 @@ fn model(a: &RunArgs, taps: Option<[usize; 4]>) -> Result<Vggt> {
             )?)
         }
     }
-}
-
-/// A perceptual colour ramp (a compact approximation of "turbo"), `t` in [0, 1].
-fn colour(t: f32) -> [u8; 3] {
-    let t = t.clamp(0.0, 1.0);
-    let r = 0.135 + t * (4.6 - t * (42.3 - t * (130.6 - t * (150.6 - t * 59.3))));
-    let g = 0.091 + t * (2.19 + t * (4.8 - t * (14.0 - t * (4.2 + t * 2.8))));
-    let b = 0.107 + t * (12.6 - t * (60.6 - t * (110.4 - t * (89.9 - t * 27.3))));
-    [r, g, b].map(|c| (c.clamp(0.0, 1.0) * 255.0).round() as u8)
 }
 
 fn write_png(path: &Path, depth: &[f32], h: usize, w: usize) -> Result<()> {

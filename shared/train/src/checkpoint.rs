@@ -205,12 +205,5 @@ pub fn export_weights(path: &Path, opt: &AdamW, ema: &Ema, dtype: DType) -> Resu
     for (name, t) in ema.weights(opt.params()) {
         tensors.insert(name.to_owned(), t.to_dtype(dtype)?);
     }
-    let mut tmp = path.as_os_str().to_owned();
-    tmp.push(".partial");
-    let tmp = PathBuf::from(tmp);
-    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).map_err(io_err(dir))?;
-    }
-    candle_core::safetensors::save(&tensors, &tmp)?;
-    std::fs::rename(&tmp, path).map_err(io_err(path))
+    crate::save_tensors_atomic(&tensors, path)
 }

@@ -70,6 +70,21 @@ pub fn write_atomic(path: &std::path::Path, bytes: &[u8]) -> Result<()> {
     std::fs::rename(&tmp, path).map_err(io_err(path))
 }
 
+/// Writes `tensors` as safetensors to `path` through `path.partial` and a rename.
+pub fn save_tensors_atomic(
+    tensors: &std::collections::HashMap<String, candle_core::Tensor>,
+    path: &std::path::Path,
+) -> Result<()> {
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(io_err(dir))?;
+    }
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".partial");
+    let tmp = PathBuf::from(tmp);
+    candle_core::safetensors::save(tensors, &tmp)?;
+    std::fs::rename(&tmp, path).map_err(io_err(path))
+}
+
 /// A ChaCha stream for one purpose of one run: independent of every other stream of the run.
 pub fn stream(seed: u64, purpose: &str, index: u64) -> rand_chacha::ChaCha8Rng {
     use rand::SeedableRng;

@@ -114,21 +114,25 @@ impl AdamW {
     pub fn load_state(&mut self, get: &dyn Fn(&str) -> Result<Tensor>, t: u64) -> Result<()> {
         for (i, (name, p)) in self.params.iter().enumerate() {
             for (kind, slot) in [("m", &mut self.m[i]), ("v", &mut self.v[i])] {
-                let key = format!("adam.{kind}.{name}");
-                let x = get(&key)?;
-                if x.dims() != p.dims() {
-                    return Err(Error::Invalid(format!(
-                        "{key}: shape {:?}, the parameter has {:?}",
-                        x.dims(),
-                        p.dims()
-                    )));
-                }
-                *slot = x;
+                *slot = state_tensor(get, &format!("adam.{kind}.{name}"), p)?;
             }
         }
         self.t = t;
         Ok(())
     }
+}
+
+/// Optimizer or EMA state `key` for parameter `p`, which must have its shape.
+fn state_tensor(get: &dyn Fn(&str) -> Result<Tensor>, key: &str, p: &Var) -> Result<Tensor> {
+    let x = get(key)?;
+    if x.dims() != p.dims() {
+        return Err(Error::Invalid(format!(
+            "{key}: shape {:?}, the parameter has {:?}",
+            x.dims(),
+            p.dims()
+        )));
+    }
+    Ok(x)
 }
 
 /// Scales the gradients of `params` so that their global L2 norm is at most `max_norm`
@@ -280,16 +284,7 @@ impl Ema {
         updates: u64,
     ) -> Result<()> {
         for (s, (name, p)) in self.shadow.iter_mut().zip(params) {
-            let key = format!("ema.{name}");
-            let x = get(&key)?;
-            if x.dims() != p.dims() {
-                return Err(Error::Invalid(format!(
-                    "{key}: shape {:?}, the parameter has {:?}",
-                    x.dims(),
-                    p.dims()
-                )));
-            }
-            *s = x;
+            *s = state_tensor(get, &format!("ema.{name}"), p)?;
         }
         self.updates = updates;
         Ok(())

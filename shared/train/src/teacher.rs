@@ -714,14 +714,7 @@ pub fn export(run: &Path, out: &Path, dtype: DType) -> Result<WeightsInfo> {
             tensors.insert(name.to_owned(), t.to_dtype(dtype)?);
         }
     }
-    let mut tmp = out.as_os_str().to_owned();
-    tmp.push(".partial");
-    let tmp = PathBuf::from(tmp);
-    if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).map_err(crate::io_err(dir))?;
-    }
-    candle_core::safetensors::save(&tensors, &tmp)?;
-    std::fs::rename(&tmp, out).map_err(crate::io_err(out))?;
+    crate::save_tensors_atomic(&tensors, out)?;
     write_atomic(
         &info_path(out),
         &serde_json::to_vec_pretty(&info).expect("serialises"),
@@ -962,14 +955,10 @@ pub fn evaluate(
 /// A perceptual colour ramp (a compact approximation of "turbo"), `t` in [0, 1].
 pub fn colour(t: f32) -> [u8; 3] {
     let t = t.clamp(0.0, 1.0);
-    let r = (34.61
-        + t * (1172.33 - t * (10793.56 - t * (33300.12 - t * (38394.49 - t * 14825.05)))))
-        .clamp(0.0, 255.0);
-    let g = (23.31 + t * (557.33 + t * (1225.33 - t * (3574.96 - t * (1073.77 + t * 707.56)))))
-        .clamp(0.0, 255.0);
-    let b = (27.2 + t * (3211.1 - t * (15327.97 - t * (27814.0 - t * (22569.18 - t * 6838.66)))))
-        .clamp(0.0, 255.0);
-    [r as u8, g as u8, b as u8]
+    let r = 0.135 + t * (4.6 - t * (42.3 - t * (130.6 - t * (150.6 - t * 59.3))));
+    let g = 0.091 + t * (2.19 + t * (4.8 - t * (14.0 - t * (4.2 + t * 2.8))));
+    let b = 0.107 + t * (12.6 - t * (60.6 - t * (110.4 - t * (89.9 - t * 27.3))));
+    [r, g, b].map(|c| (c.clamp(0.0, 1.0) * 255.0).round() as u8)
 }
 
 /// One PNG per frame: a row per view of [RGB | rendered depth | predicted depth | per-pixel mean],
