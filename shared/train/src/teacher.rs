@@ -58,6 +58,10 @@ pub struct DataConfig {
 pub struct ModelConfig {
     /// `cpu-small` (the pipeline's VGGT) or `tiny` (tests).
     pub preset: String,
+    /// Start from these exported teacher weights (`r3dp train export`, or a run's
+    /// `teacher.safetensors`) instead of seeded random ones: every parameter must be there with its
+    /// shape. The optimizer moments and the EMA start fresh.
+    pub init: Option<PathBuf>,
 }
 
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -84,6 +88,11 @@ pub struct LossConfig {
     pub gradient_scales: usize,
     /// Weight of the point-map loss next to the depth loss.
     pub point_weight: f64,
+    /// Weight of object pixels (blocks and grippers, from the id mask) in the confidence and
+    /// regression terms, table and background 1; the terms are means under these weights. 1 is
+    /// VGGT's loss. Objects are ~4 % of the valid pixels, and under the confidence term a pixel's
+    /// gradient falls as its residual grows, so with 1 the table drowns them out (#15).
+    pub object_weight: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -131,6 +140,7 @@ impl Default for ModelConfig {
     fn default() -> Self {
         Self {
             preset: "cpu-small".into(),
+            init: None,
         }
     }
 }
@@ -158,6 +168,7 @@ impl Default for LossConfig {
             alpha: 0.2,
             gradient_scales: 4,
             point_weight: 1.0,
+            object_weight: 1.0,
         }
     }
 }
@@ -192,9 +203,15 @@ impl VggtJob {
         if job.optim.steps == 0 || job.optim.batch == 0 {
             return Err(bad("optim.steps and optim.batch must be at least 1".into()));
         }
-        if !(job.optim.peak_lr > 0.0) || job.loss.gradient_scales > 8 || job.loss.alpha < 0.0 {
+        if !(job.optim.peak_lr > 0.0)
+            || job.loss.gradient_scales > 8
+            || job.loss.alpha < 0.0
+            || !(job.loss.object_weight > 0.0)
+        {
             return Err(bad(
-                "optim.peak_lr must be > 0, loss.gradient_scales ≤ 8, loss.alpha ≥ 0".into(),
+                "optim.peak_lr must be > 0, loss.gradient_scales ≤ 8, loss.alpha ≥ 0, \
+                 loss.object_weight > 0"
+                    .into(),
             ));
         }
         preset(&job.model.preset).map_err(|e| bad(e.to_string()))?;
@@ -235,21 +252,39 @@ struct Batch {
     images: Tensor,
     depth: Tensor,
     points: Tensor,
+    /// 1 where the depth is valid.
     mask: Tensor,
+    /// `mask`, with object pixels at `object_weight`.
+    weight: Tensor,
+    /// 1 on valid object pixels.
+    objects: Tensor,
 }
 
-fn batch(f: &GeoFrame, set: &GeoSet, jitter: Option<(&ColorJitter, u64, u64)>) -> Result<Batch> {
+fn batch(
+    f: &GeoFrame,
+    set: &GeoSet,
+    jitter: Option<(&ColorJitter, u64, u64)>,
+    object_weight: f64,
+) -> Result<Batch> {
     let (v, h, w) = (set.views, set.height, set.width);
     let rgb = match jitter {
         Some((j, seed, draw)) => j.apply(&f.rgb, v, Some(&mut stream(seed, "jitter", draw))),
         None => ColorJitter::default().apply(&f.rgb, v, None::<&mut rand_chacha::ChaCha8Rng>),
     };
     let mask: Vec<f32> = f.depth.iter().map(|&d| f32::from(d > 0.0)).collect();
+    let objects: Vec<f32> = (mask.iter().zip(&f.ids))
+        .map(|(&m, &id)| if is_object(id) { m } else { 0.0 })
+        .collect();
+    let weight: Vec<f32> = (mask.iter().zip(&objects))
+        .map(|(&m, &o)| if o > 0.0 { object_weight as f32 } else { m })
+        .collect();
     Ok(Batch {
         images: data::tensor(rgb, &[v, 3, h, w])?,
         depth: data::tensor(f.depth.clone(), &[v, h, w])?,
         points: data::tensor(f.points_in_view0(h, w), &[v, h, w, 3])?,
         mask: data::tensor(mask, &[v, h, w])?,
+        weight: data::tensor(weight, &[v, h, w])?,
+        objects: data::tensor(objects, &[v, h, w])?,
     })
 }
 
@@ -262,15 +297,21 @@ pub struct Terms {
     pub point_conf: f64,
     pub point_reg: f64,
     pub point_grad: f64,
+    /// Depth AbsRel over the frame's valid pixels (a diagnostic, not a loss term).
+    pub abs_rel: f64,
+    /// Depth AbsRel over its object pixels (0 when it has none).
+    pub object_abs_rel: f64,
 }
 
-const TERMS: [&str; 6] = [
+const TERMS: [&str; 8] = [
     "depth_conf",
     "depth_reg",
     "depth_grad",
     "point_conf",
     "point_reg",
     "point_grad",
+    "abs_rel",
+    "object_abs_rel",
 ];
 
 impl Terms {
@@ -282,6 +323,8 @@ impl Terms {
             self.point_conf,
             self.point_reg,
             self.point_grad,
+            self.abs_rel,
+            self.object_abs_rel,
         ]
     }
 
@@ -292,6 +335,8 @@ impl Terms {
         self.point_conf += k * o.point_conf;
         self.point_reg += k * o.point_reg;
         self.point_grad += k * o.point_grad;
+        self.abs_rel += k * o.abs_rel;
+        self.object_abs_rel += k * o.object_abs_rel;
     }
 }
 
@@ -350,24 +395,39 @@ fn gradient_loss(diff: &Tensor, mask: &Tensor, scales: usize) -> Result<Tensor> 
 }
 
 /// The confidence-weighted regression loss of one output: `mean(r·C − α·log C)`,
-/// `mean(r)` and the gradient term, over valid pixels; `r` the per-pixel L2 residual.
+/// `mean(r)` and the gradient term; `r` the per-pixel L2 residual. The means are over valid
+/// pixels under `weight` (the mask, or the mask with objects up-weighted); the gradient term
+/// reads the plain `mask`.
 fn regression(
     pred: &Tensor,
     gt: &Tensor,
     conf: &Tensor,
     mask: &Tensor,
+    weight: &Tensor,
     cfg: &LossConfig,
 ) -> Result<(Tensor, Tensor, Tensor)> {
-    let n = scalar(&mask.sum_all()?)?.max(1.0);
+    let n = scalar(&weight.sum_all()?)?.max(1.0);
     let diff = (pred - gt)?;
     // ‖·‖₂ over channels; the 1e-12 keeps the derivative finite at a zero residual.
     let r = (diff.sqr()?.sum(3)? + 1e-12)?.sqrt()?;
-    let r = (r * mask)?;
-    let conf_term = ((r.mul(conf)? - (conf.log()? * cfg.alpha)?)? * mask)?.sum_all()?;
+    let conf_term = ((r.mul(conf)? - (conf.log()? * cfg.alpha)?)? * weight)?.sum_all()?;
     let loss_conf = (conf_term / n)?;
-    let loss_reg = (r.sum_all()? / n)?;
+    let loss_reg = ((r * weight)?.sum_all()? / n)?;
     let loss_grad = gradient_loss(&diff, mask, cfg.gradient_scales)?;
     Ok((loss_conf, loss_reg, loss_grad))
+}
+
+/// Mean `|d̂ − d| / d` over the pixels where `mask` is 1 (0 when there are none); not tracked.
+fn abs_rel(pred: &Tensor, gt: &Tensor, mask: &Tensor) -> Result<f64> {
+    let n = scalar(&mask.sum_all()?)?;
+    if n == 0.0 {
+        return Ok(0.0);
+    }
+    let pred = pred.detach().reshape(gt.shape())?;
+    // Invalid pixels have d = 0: divide by 1 there; the mask zeroes them.
+    let safe = (gt + mask.affine(-1.0, 1.0)?)?;
+    let rel = ((pred - gt)?.abs()? / safe)?;
+    Ok(scalar(&(rel * mask)?.sum_all()?)? / n)
 }
 
 /// The teacher's loss on one frame: depth (conf + reg + grad) + point_weight · points (the same).
@@ -379,9 +439,10 @@ fn frame_loss(net: &Vggt, b: &Batch, cfg: &LossConfig) -> Result<(Tensor, Terms)
         &b.depth.unsqueeze(3)?,
         &out.depth_conf,
         &b.mask,
+        &b.weight,
         cfg,
     )?;
-    let (pc, pr, pg) = regression(&pts, &b.points, &pconf, &b.mask, cfg)?;
+    let (pc, pr, pg) = regression(&pts, &b.points, &pconf, &b.mask, &b.weight, cfg)?;
     let depth = ((&dc + &dr)? + &dg)?;
     let point = ((&pc + &pr)? + &pg)?;
     let loss = (depth + (point * cfg.point_weight)?)?;
@@ -393,6 +454,8 @@ fn frame_loss(net: &Vggt, b: &Batch, cfg: &LossConfig) -> Result<(Tensor, Terms)
         point_conf: s(&pc)?,
         point_reg: s(&pr)?,
         point_grad: s(&pg)?,
+        abs_rel: abs_rel(&out.depth, &b.depth, &b.mask)?,
+        object_abs_rel: abs_rel(&out.depth, &b.depth, &b.objects)?,
     };
     Ok((loss, terms))
 }
@@ -444,6 +507,31 @@ pub fn build(cfg: &VggtConfig, seed: u64) -> Result<(Vggt, Vec<(String, Var)>)> 
     Ok((net, params))
 }
 
+/// Sets every parameter from exported weights, by name; a missing tensor or a shape that differs
+/// is an error naming it (a file of another preset must not half-load).
+fn init_from(params: &[(String, Var)], path: &Path) -> Result<()> {
+    let bad = |why: String| Error::Checkpoint {
+        path: path.to_owned(),
+        why,
+    };
+    let tensors = candle_core::safetensors::load(path, &Device::Cpu)
+        .map_err(|e| bad(format!("cannot read the initial weights: {e}")))?;
+    for (name, var) in params {
+        let t = tensors
+            .get(name)
+            .ok_or_else(|| bad(format!("has no tensor {name} (model.init needs every one)")))?;
+        if t.dims() != var.dims() {
+            return Err(bad(format!(
+                "{name} has shape {:?}, the model's is {:?} (another preset?)",
+                t.dims(),
+                var.dims()
+            )));
+        }
+        var.set(&t.to_dtype(DType::F32)?)?;
+    }
+    Ok(())
+}
+
 /// Trains (or resumes) the teacher described by `job` into `out`.
 pub fn train(
     job: &VggtJob,
@@ -458,6 +546,9 @@ pub fn train(
     let val_set = data::load_geo(&files, Split::Validation, m, job.data.frame_stride).ok();
     let cfg = preset(&job.model.preset)?;
     let (net, params) = build(&cfg, job.seed)?;
+    if let Some(init) = &job.model.init {
+        init_from(&params, init)?;
+    }
     let mut opt = AdamW::new(params, job.optim.adamw)?;
     let mut ema = Ema::new(opt.params(), job.optim.ema)?;
     let config_text = toml::to_string(job).expect("a job serialises");
@@ -532,6 +623,21 @@ pub fn train(
         checkpoint::export_weights(&weights, opt, ema, DType::F32)?;
         write_weights_sidecar(&weights, &cfg, side)
     };
+    // The starting point's validation row (random or `model.init` weights), once per run.
+    if side.step == 0
+        && let Some(vs) = &val_set
+    {
+        let (l, t) = validation_loss(&net, vs, job)?;
+        log.push(Row {
+            step: 0,
+            split: "val".into(),
+            loss: l,
+            lr: sched.lr(0),
+            grad_norm: f64::NAN,
+            samples_per_s: f64::NAN,
+            terms: t.to_vec(),
+        })?;
+    }
     while side.step < end {
         let t0 = Instant::now();
         let step = side.step;
@@ -542,7 +648,12 @@ pub fn train(
         for k in 0..b {
             let draw = step * b as u64 + k as u64;
             let f = &train_set.frames[shuffler.get(draw)];
-            let batch = batch(f, &train_set, Some((&job.augment, job.seed, draw)))?;
+            let batch = batch(
+                f,
+                &train_set,
+                Some((&job.augment, job.seed, draw)),
+                job.loss.object_weight,
+            )?;
             let (l, t) = frame_loss(&net, &batch, &job.loss)?;
             terms.add(&t, 1.0 / b as f64);
             loss_sum = Some(match loss_sum {
@@ -643,7 +754,7 @@ fn validation_loss(net: &Vggt, set: &GeoSet, job: &VggtJob) -> Result<(f64, Term
     // Spread the frames over the split rather than taking one episode's first frames.
     let step = (set.frames.len() / n).max(1);
     for f in set.frames.iter().step_by(step).take(n) {
-        let b = batch(f, set, None)?;
+        let b = batch(f, set, None, job.loss.object_weight)?;
         let (l, t) = frame_loss(net, &b, &job.loss)?;
         sum += scalar(&l.detach())?;
         terms.add(&t, 1.0 / n as f64);
@@ -842,7 +953,7 @@ pub fn mean_depth(set: &GeoSet) -> Vec<f32> {
 type Prediction = (Vec<f32>, Vec<f32>);
 
 fn predict(net: &Vggt, f: &GeoFrame, set: &GeoSet) -> Result<Prediction> {
-    let b = batch(f, set, None)?;
+    let b = batch(f, set, None, 1.0)?;
     let out = net.forward_with_points(&b.images, &[])?;
     let depth = out.depth.flatten_all()?.to_vec1::<f32>()?;
     let pts = out
@@ -1057,10 +1168,15 @@ mod tests {
                 let raw_conf = randn_var_f64(2, &[s, h, w]);
                 let gt = randn_f64(3, &[s, h, w, c]);
                 let mask: Vec<f64> = (0..s * h * w).map(|i| f64::from(i % 5 != 2)).collect();
+                // Up-weighted "object" pixels, as `loss.object_weight` makes them.
+                let weight: Vec<f64> = (mask.iter().enumerate())
+                    .map(|(i, &m)| if i % 7 == 3 { 4.0 * m } else { m })
+                    .collect();
                 let mask = Tensor::from_vec(mask, (s, h, w), &Device::Cpu).unwrap();
+                let weight = Tensor::from_vec(weight, (s, h, w), &Device::Cpu).unwrap();
                 let f = |t: &[Tensor]| -> candle_core::Result<Tensor> {
                     let conf = (t[1].exp()? + 1.0)?;
-                    let (a, b, g) = regression(&t[0], &gt, &conf, &mask, &cfg)
+                    let (a, b, g) = regression(&t[0], &gt, &conf, &mask, &weight, &cfg)
                         .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
                     Tensor::stack(&[a, b, g], 0)
                 };
