@@ -118,15 +118,9 @@ pub fn policy(p: &Pipeline, embedding_dim: usize) -> Result<Policy> {
     )?)
 }
 
-/// The S3DF of one frame: VGGT's aggregator outputs at the `taps`, patch tokens only,
-/// `(taps, V, P, 2C)`.
+/// The S3DF of one frame ([`vggt::Vggt::s3df`]): `(taps, V, P, 2C)`, patch tokens only.
 pub fn s3df(model: &vggt::Vggt, images: &Tensor, taps: &[usize]) -> Result<Tensor> {
-    let tokens = model.aggregator.forward(images, taps)?.layers;
-    let patches = tokens
-        .values()
-        .map(|t| t.narrow(1, vggt::PATCH_START_IDX, t.dim(1)? - vggt::PATCH_START_IDX))
-        .collect::<candle_core::Result<Vec<_>>>()?;
-    Ok(Tensor::stack(&patches, 0)?)
+    Ok(model.s3df(images, taps)?)
 }
 
 #[cfg(test)]

@@ -99,7 +99,7 @@ enum TrainCmd {
     /// The slow system's teacher: VGGT (aggregator, depth and point heads) on rendered depth and
     /// point maps.
     Vggt(train_cmd::TrainArgs),
-    /// TFPNet distilled from the teacher (#16): not implemented yet.
+    /// The fast system: TFPNet distilled from the frozen teacher over 4-frame roll-outs.
     Tfpnet(train_cmd::TrainArgs),
     /// The policies (#17): not implemented yet.
     Policy(train_cmd::TrainArgs),
@@ -111,6 +111,9 @@ enum TrainCmd {
 enum EvalCmd {
     /// Depth AbsRel, δ < 1.25 and point error of a trained teacher, with two baselines.
     Vggt(train_cmd::EvalVggtArgs),
+    /// TFPNet's cosine to the teacher versus gap and roll-out length, against reuse and no key
+    /// frame, and its features decoded to depth.
+    Tfpnet(train_cmd::EvalTfpnetArgs),
 }
 
 #[derive(Subcommand)]
@@ -147,16 +150,22 @@ fn main() {
                 Err(e) => Err(e),
             },
             TrainCmd::Export(a) => train_cmd::export(a),
-            TrainCmd::Tfpnet(_) | TrainCmd::Policy(_) => {
+            TrainCmd::Tfpnet(a) => match train_cmd::train_tfpnet(a) {
+                Ok(code) => std::process::exit(code),
+                Err(e) => Err(e),
+            },
+            TrainCmd::Policy(_) => {
                 eprintln!(
-                    "error: `r3dp train tfpnet` and `r3dp train policy` are not implemented yet                      (issues #16 and #17); `r3dp train vggt` is"
+                    "error: `r3dp train policy` is not implemented yet (issue #17); \
+                     `r3dp train vggt` and `r3dp train tfpnet` are"
                 );
                 std::process::exit(2);
             }
         },
-        Cmd::Eval {
-            cmd: EvalCmd::Vggt(a),
-        } => train_cmd::eval_vggt(a),
+        Cmd::Eval { cmd } => match cmd {
+            EvalCmd::Vggt(a) => train_cmd::eval_vggt(a),
+            EvalCmd::Tfpnet(a) => train_cmd::eval_tfpnet(a),
+        },
         Cmd::Camera(a) => r3dp_pipeline::camera::run(a),
         Cmd::SlowEncoder(a) => r3dp_pipeline::slow_encoder::run(a),
         Cmd::FastEncoder(a) => r3dp_pipeline::fast_encoder::run(a),

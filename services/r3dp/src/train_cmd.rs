@@ -2,6 +2,7 @@
 
 use anyhow::{Context, Result, bail};
 use r3dp_train::teacher::{self, RunOptions, VggtJob};
+use r3dp_train::tfpnet::{self, TfpnetJob};
 use std::path::{Path, PathBuf};
 
 #[derive(clap::Args)]
@@ -47,33 +48,48 @@ pub fn train_vggt(a: TrainArgs) -> Result<i32> {
         }
     };
     set_threads(job.threads);
-    let out = a.out.unwrap_or_else(|| PathBuf::from("runs/train/vggt"));
-    let bar = if a.no_progress {
+    let out = a.out.clone().unwrap_or_else(|| PathBuf::from("runs/train/vggt"));
+    let bar = bar("vggt", job.optim.steps, a.no_progress);
+    let summary = teacher::train(&job, &out, &options(&a), &mut |p| tick(&bar, p))?;
+    bar.finish();
+    report("vggt", &summary);
+    Ok(0)
+}
+
+fn options(a: &TrainArgs) -> RunOptions {
+    RunOptions {
+        resume: a.resume,
+        stop_after: a.stop_after,
+    }
+}
+
+fn bar(job: &str, steps: u64, hidden: bool) -> indicatif::ProgressBar {
+    let bar = if hidden {
         indicatif::ProgressBar::hidden()
     } else {
-        indicatif::ProgressBar::new(job.optim.steps)
+        indicatif::ProgressBar::new(steps)
     };
     bar.set_style(
-        indicatif::ProgressStyle::with_template(
-            "vggt [{bar:30}] {pos}/{len} {msg} {elapsed} (eta {eta})",
-        )
+        indicatif::ProgressStyle::with_template(&format!(
+            "{job} [{{bar:30}}] {{pos}}/{{len}} {{msg}} {{elapsed}} (eta {{eta}})"
+        ))
         .expect("static template")
         .progress_chars("=> "),
     );
-    let opts = RunOptions {
-        resume: a.resume,
-        stop_after: a.stop_after,
-    };
-    let summary = teacher::train(&job, &out, &opts, &mut |p| {
-        bar.set_position(p.step);
-        bar.set_message(format!(
-            "loss {:.4} lr {:.2e} {:.2} samples/s",
-            p.loss, p.lr, p.samples_per_s
-        ));
-    })?;
-    bar.finish();
+    bar
+}
+
+fn tick(bar: &indicatif::ProgressBar, p: r3dp_train::run::Progress) {
+    bar.set_position(p.step);
+    bar.set_message(format!(
+        "loss {:.4} lr {:.2e} {:.2} samples/s",
+        p.loss, p.lr, p.samples_per_s
+    ));
+}
+
+fn report(job: &str, summary: &r3dp_train::run::Summary) {
     println!(
-        "vggt: step {} ({} samples, {:.0} s of training, {:.3} samples/s){}; weights {}",
+        "{job}: step {} ({} samples, {:.0} s of training, {:.3} samples/s){}; weights {}",
         summary.step,
         summary.samples,
         summary.train_seconds,
@@ -83,6 +99,32 @@ pub fn train_vggt(a: TrainArgs) -> Result<i32> {
             .map_or(String::new(), |l| format!(", validation loss {l:.4}")),
         summary.weights.display()
     );
+}
+
+/// `r3dp train tfpnet`. Returns the exit code (2: bad config).
+pub fn train_tfpnet(a: TrainArgs) -> Result<i32> {
+    let text = std::fs::read_to_string(&a.config)
+        .with_context(|| format!("reading {}", a.config.display()))?;
+    let job = match TfpnetJob::parse(&a.config, &text) {
+        Ok(j) => j,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return Ok(2);
+        }
+    };
+    set_threads(job.threads);
+    let out = a.out.clone().unwrap_or_else(|| PathBuf::from("runs/train/tfpnet"));
+    let mut on_cache = |done: usize, total: usize, computed: bool| {
+        if computed && !a.no_progress {
+            eprint!("\rteacher features: {done}/{total} episodes");
+        }
+    };
+    let bar = bar("tfpnet", job.optim.steps, a.no_progress);
+    let summary = tfpnet::train(&job, &out, &options(&a), &mut on_cache, &mut |p| {
+        tick(&bar, p)
+    })?;
+    bar.finish();
+    report("tfpnet", &summary);
     Ok(0)
 }
 
@@ -154,6 +196,78 @@ pub fn eval_vggt(a: EvalVggtArgs) -> Result<()> {
 }
 
 #[derive(clap::Args)]
+pub struct EvalTfpnetArgs {
+    /// Exported TFPNet weights (with their `.json`).
+    #[arg(long)]
+    weights: PathBuf,
+    /// The teacher whose S3DF is the target (default: the one in the weights' `.json`).
+    #[arg(long)]
+    teacher: Option<PathBuf>,
+    /// Held-out episodes (seeds the training never saw).
+    #[arg(long)]
+    episodes: PathBuf,
+    /// The teacher-feature cache.
+    #[arg(long, default_value = "runs/cache/s3df")]
+    cache: PathBuf,
+    /// Gaps g = 1 … this (one hop from a true S3DF).
+    #[arg(long, default_value_t = 8)]
+    max_gap: usize,
+    /// Roll-out lengths n = 1 … this (as far as the episodes reach).
+    #[arg(long, default_value_t = 32)]
+    max_rollout: usize,
+    /// Decode depth for every n-th key frame (the DPT head dominates the cost).
+    #[arg(long, default_value_t = 4)]
+    depth_stride: usize,
+    /// Write the Fig. 4 pictures (RGB | teacher | TFPNet | rendered depth, gaps 1, 4, 8) here.
+    #[arg(long)]
+    png: Option<PathBuf>,
+    /// How many episodes get pictures.
+    #[arg(long, default_value_t = 2)]
+    pictures: usize,
+    /// Also write the tables (Markdown) and the numbers (JSON, `.json` beside it) here.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Kernel threads (0 = every core).
+    #[arg(long, default_value_t = 0)]
+    threads: usize,
+}
+
+/// `r3dp eval tfpnet`.
+pub fn eval_tfpnet(a: EvalTfpnetArgs) -> Result<()> {
+    set_threads(a.threads);
+    let (_, info) = tfpnet::load_weights(&a.weights)?;
+    let teacher = a.teacher.clone().unwrap_or_else(|| info.teacher.clone());
+    let eval = r3dp_train::data::list_episodes(&a.episodes)?;
+    let opts = tfpnet::EvalOptions {
+        max_gap: a.max_gap,
+        max_rollout: a.max_rollout,
+        depth_stride: a.depth_stride,
+        depth_gaps: vec![1, 4, 8],
+        png: a.png.clone().map(|d| (d, a.pictures)),
+    };
+    let report = tfpnet::evaluate(&a.weights, &teacher, &eval, &a.cache, &opts, &mut |d, n| {
+        eprint!("\r{d}/{n} episodes");
+    })?;
+    eprintln!();
+    let md = format!(
+        "`r3dp eval tfpnet --weights {} --teacher {} --episodes {}`\n\n{}",
+        a.weights.display(),
+        teacher.display(),
+        a.episodes.display(),
+        tfpnet::markdown(&report)
+    );
+    print!("{md}");
+    if let Some(out) = &a.out {
+        r3dp_train::write_atomic(out, md.as_bytes())?;
+        r3dp_train::write_atomic(
+            &out.with_extension("json"),
+            &serde_json::to_vec_pretty(&report)?,
+        )?;
+    }
+    Ok(())
+}
+
+#[derive(clap::Args)]
 pub struct ExportArgs {
     /// The run directory (`r3dp train vggt --out`).
     #[arg(long)]
@@ -173,10 +287,11 @@ pub fn export(a: ExportArgs) -> Result<()> {
     } else {
         candle_core::DType::F32
     };
-    let info = teacher::export(&a.run, &a.out, dtype)?;
+    let info = r3dp_train::run::export(&a.run, &a.out, dtype)?;
     println!(
-        "{}: EMA weights of step {} ({} samples, {:.0} s of training) as {dtype:?}",
+        "{}: {} EMA weights of step {} ({} samples, {:.0} s of training) as {dtype:?}",
         a.out.display(),
+        info.job,
         info.step,
         info.samples,
         info.train_seconds

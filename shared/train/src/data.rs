@@ -65,8 +65,31 @@ pub struct GeoSet {
     pub height: usize,
     pub width: usize,
     pub frames: Vec<GeoFrame>,
-    /// Episodes read, `(task, seed)`.
+    /// Episodes read, `(task, seed)`, in file order.
     pub episodes: Vec<(String, u64)>,
+    /// Their files, in the same order.
+    pub files: Vec<PathBuf>,
+}
+
+impl GeoSet {
+    /// Each episode's frames as a range of [`Self::frames`] (frames of one episode are contiguous
+    /// and in time order), in the order of [`Self::episodes`].
+    pub fn episode_ranges(&self) -> Vec<std::ops::Range<usize>> {
+        let mut out: Vec<std::ops::Range<usize>> = Vec::with_capacity(self.episodes.len());
+        for (i, f) in self.frames.iter().enumerate() {
+            match out.last_mut() {
+                Some(r) if {
+                    let p = &self.frames[r.start];
+                    p.task == f.task && p.episode_seed == f.episode_seed
+                } =>
+                {
+                    r.end = i + 1
+                }
+                _ => out.push(i..i + 1),
+            }
+        }
+        out
+    }
 }
 
 /// Which episodes to take.
@@ -116,6 +139,7 @@ pub fn load_geo(files: &[PathBuf], split: Split, modulo: u64, stride: usize) -> 
             width: w,
             frames: Vec::new(),
             episodes: Vec::new(),
+            files: Vec::new(),
         });
         if (s.views, s.height, s.width) != (v, h, w) {
             return Err(Error::Data {
@@ -128,6 +152,7 @@ pub fn load_geo(files: &[PathBuf], split: Split, modulo: u64, stride: usize) -> 
         }
         s.episodes
             .push((ep.meta.task.name().to_owned(), ep.meta.seed));
+        s.files.push(path.clone());
         let px = v * 3 * h * w;
         for (i, ((_, hdr, payload), (depth, ids))) in ep
             .frames

@@ -5,11 +5,14 @@
 //! - [`checkpoint`]: safetensors (weights, EMA, optimizer moments) plus a JSON sidecar (job, step,
 //!   seed, data hash, code version, the job config), written atomically; a resumed run continues
 //!   bit for bit;
+//! - [`run`]: the loop every job shares (schedule, clipping, EMA, validation, checkpoints, resume);
 //! - [`runlog`]: a CSV of every logged step and an SVG of the train / validation loss curves;
 //! - [`data`]: the simulator's MCAP episodes as datasets, split by episode seed, with seeded
 //!   shuffling and colour jitter;
 //! - [`teacher`]: the slow system's teacher, VGGT trained on rendered depth and point maps, and its
-//!   evaluation against the per-pixel-mean and random-weight baselines.
+//!   evaluation against the per-pixel-mean and random-weight baselines;
+//! - [`tfpnet`]: the fast system, TFPNet distilled from the frozen teacher over roll-outs, with a
+//!   teacher-feature cache, and its evaluation against reusing the key frame's S3DF.
 //!
 //! Determinism: every random draw comes from a ChaCha stream keyed by (job seed, purpose, step or
 //! epoch), so a run's batches and augmentations do not depend on where it was resumed.
@@ -17,8 +20,10 @@
 pub mod checkpoint;
 pub mod data;
 pub mod optim;
+pub mod run;
 pub mod runlog;
 pub mod teacher;
+pub mod tfpnet;
 
 use std::path::PathBuf;
 

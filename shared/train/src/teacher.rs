@@ -10,16 +10,14 @@
 //!   point loss disabled; its commented alternative is the "normal" term);
 //! - colour jitter only, no crops: a crop would change the intrinsics the services run with.
 
-use crate::checkpoint::{self, Sidecar};
+use crate::checkpoint::Sidecar;
 use crate::data::{self, ColorJitter, GeoFrame, GeoSet, Shuffler, Split};
-use crate::optim::{AdamW, AdamWConfig, Cosine, Ema, EmaConfig, clip_grad_norm};
-use crate::runlog::{Row, RunLog};
-use crate::{Error, Result, stream, write_atomic};
+pub use crate::run::{LogConfig, OptimConfig, Progress, RunOptions, Summary};
+use crate::{Error, Result, run, stream, write_atomic};
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::VarMap;
 use r3dp_models::vggt::{Config as VggtConfig, Vggt};
 use std::path::{Path, PathBuf};
-use std::time::Instant;
 
 /// The job name in configs and checkpoints.
 pub const JOB: &str = "vggt";
@@ -66,21 +64,6 @@ pub struct ModelConfig {
 
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields, default)]
-pub struct OptimConfig {
-    /// Updates in the whole run (the cosine schedule's length).
-    pub steps: u64,
-    /// Multi-view frames per update.
-    pub batch: usize,
-    pub peak_lr: f64,
-    pub warmup_steps: u64,
-    /// Clip the global gradient norm to this (0 = off).
-    pub clip_grad_norm: f64,
-    pub adamw: AdamWConfig,
-    pub ema: EmaConfig,
-}
-
-#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(deny_unknown_fields, default)]
 pub struct LossConfig {
     /// α of the −α·log(confidence) term (VGGT's code: 0.2).
     pub alpha: f64,
@@ -93,21 +76,6 @@ pub struct LossConfig {
     /// VGGT's loss. Objects are ~4 % of the valid pixels, and under the confidence term a pixel's
     /// gradient falls as its residual grows, so with 1 the table drowns them out (#15).
     pub object_weight: f64,
-}
-
-#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct LogConfig {
-    /// Log a training row every n updates.
-    pub every: u64,
-    /// Validation loss every n updates (and at the end).
-    pub validate_every: u64,
-    /// Validation frames (the first n of the split, in order).
-    pub validation_frames: usize,
-    /// Checkpoint every n updates …
-    pub checkpoint_every: u64,
-    /// … or after this many minutes since the last one, whichever comes first.
-    pub checkpoint_minutes: f64,
 }
 
 impl Default for VggtJob {
@@ -145,23 +113,6 @@ impl Default for ModelConfig {
     }
 }
 
-impl Default for OptimConfig {
-    fn default() -> Self {
-        Self {
-            steps: 2000,
-            batch: 1,
-            peak_lr: 3e-4,
-            warmup_steps: 100,
-            clip_grad_norm: 1.0,
-            adamw: AdamWConfig {
-                weight_decay: 0.05,
-                ..AdamWConfig::default()
-            },
-            ema: EmaConfig::default(),
-        }
-    }
-}
-
 impl Default for LossConfig {
     fn default() -> Self {
         Self {
@@ -169,18 +120,6 @@ impl Default for LossConfig {
             gradient_scales: 4,
             point_weight: 1.0,
             object_weight: 1.0,
-        }
-    }
-}
-
-impl Default for LogConfig {
-    fn default() -> Self {
-        Self {
-            every: 10,
-            validate_every: 250,
-            validation_frames: 24,
-            checkpoint_every: 250,
-            checkpoint_minutes: 5.0,
         }
     }
 }
@@ -460,36 +399,6 @@ fn frame_loss(net: &Vggt, b: &Batch, cfg: &LossConfig) -> Result<(Tensor, Terms)
     Ok((loss, terms))
 }
 
-/// Options of one invocation (not part of the job: they do not change the result).
-#[derive(Debug, Clone, Default)]
-pub struct RunOptions {
-    /// Continue from the run directory's checkpoint.
-    pub resume: bool,
-    /// Stop (with a checkpoint) after this update, before `optim.steps` (tests, time-boxed runs).
-    pub stop_after: Option<u64>,
-}
-
-/// Progress, for a bar.
-#[derive(Debug, Clone, Copy)]
-pub struct Progress {
-    pub step: u64,
-    pub total: u64,
-    pub loss: f64,
-    pub lr: f64,
-    pub samples_per_s: f64,
-}
-
-/// What a run did.
-#[derive(Debug, Clone)]
-pub struct Summary {
-    pub step: u64,
-    pub train_seconds: f64,
-    pub samples: u64,
-    pub last_val_loss: Option<f64>,
-    /// The exported EMA weights.
-    pub weights: PathBuf,
-}
-
 /// Builds the teacher with seeded initial weights; its parameters by name.
 pub fn build(cfg: &VggtConfig, seed: u64) -> Result<(Vggt, Vec<(String, Var)>)> {
     let vm = VarMap::new();
@@ -507,29 +416,43 @@ pub fn build(cfg: &VggtConfig, seed: u64) -> Result<(Vggt, Vec<(String, Var)>)> 
     Ok((net, params))
 }
 
-/// Sets every parameter from exported weights, by name; a missing tensor or a shape that differs
-/// is an error naming it (a file of another preset must not half-load).
-fn init_from(params: &[(String, Var)], path: &Path) -> Result<()> {
-    let bad = |why: String| Error::Checkpoint {
-        path: path.to_owned(),
-        why,
-    };
-    let tensors = candle_core::safetensors::load(path, &Device::Cpu)
-        .map_err(|e| bad(format!("cannot read the initial weights: {e}")))?;
-    for (name, var) in params {
-        let t = tensors
-            .get(name)
-            .ok_or_else(|| bad(format!("has no tensor {name} (model.init needs every one)")))?;
-        if t.dims() != var.dims() {
-            return Err(bad(format!(
-                "{name} has shape {:?}, the model's is {:?} (another preset?)",
-                t.dims(),
-                var.dims()
-            )));
-        }
-        var.set(&t.to_dtype(DType::F32)?)?;
+/// The teacher's half of the loop: one two-view frame per sample.
+struct TeacherTask<'a> {
+    job: &'a VggtJob,
+    cfg: VggtConfig,
+    net: Vggt,
+    train: GeoSet,
+    val: Option<GeoSet>,
+    shuffler: Shuffler,
+}
+
+impl run::Task for TeacherTask<'_> {
+    fn loss(&mut self, draw: u64) -> Result<(Tensor, Vec<f64>)> {
+        let f = &self.train.frames[self.shuffler.get(draw)];
+        let job = self.job;
+        let b = batch(
+            f,
+            &self.train,
+            Some((&job.augment, job.seed, draw)),
+            job.loss.object_weight,
+        )?;
+        let (l, t) = frame_loss(&self.net, &b, &job.loss)?;
+        Ok((l, t.to_vec()))
     }
-    Ok(())
+
+    fn validate(&mut self) -> Result<Option<(f64, Vec<f64>)>> {
+        match &self.val {
+            None => Ok(None),
+            Some(vs) => {
+                let (l, t) = validation_loss(&self.net, vs, self.job)?;
+                Ok(Some((l, t.to_vec())))
+            }
+        }
+    }
+
+    fn describe(&self, weights: &Path, side: &Sidecar) -> Result<()> {
+        write_weights_sidecar(weights, &self.cfg, side)
+    }
 }
 
 /// Trains (or resumes) the teacher described by `job` into `out`.
@@ -542,207 +465,33 @@ pub fn train(
     let files = data::list_episodes(&job.data.episodes)?;
     let data_hash = data::hash_files(&files)?;
     let m = job.data.validation_seed_modulo;
-    let train_set = data::load_geo(&files, Split::Train, m, job.data.frame_stride)?;
-    let val_set = data::load_geo(&files, Split::Validation, m, job.data.frame_stride).ok();
+    let train = data::load_geo(&files, Split::Train, m, job.data.frame_stride)?;
+    let val = data::load_geo(&files, Split::Validation, m, job.data.frame_stride).ok();
     let cfg = preset(&job.model.preset)?;
     let (net, params) = build(&cfg, job.seed)?;
     if let Some(init) = &job.model.init {
-        init_from(&params, init)?;
+        run::init_from(&params, init)?;
     }
-    let mut opt = AdamW::new(params, job.optim.adamw)?;
-    let mut ema = Ema::new(opt.params(), job.optim.ema)?;
-    let config_text = toml::to_string(job).expect("a job serialises");
-    let ckpt = out.join("checkpoint");
-    let mut side = Sidecar {
-        job: JOB.into(),
-        step: 0,
+    let spec = run::Spec {
+        job: JOB,
         seed: job.seed,
-        data_hash: data_hash.clone(),
-        code_version: checkpoint::code_version().into(),
-        config: config_text.clone(),
-        train_seconds: 0.0,
-        samples: 0,
-        ema_updates: 0,
-        tensor_bytes: 0,
-        tensor_crc32: String::new(),
+        config_text: toml::to_string(job).expect("a job serialises"),
+        data_hash,
+        optim: &job.optim,
+        log: &job.log,
+        terms: &TERMS,
+        weights_file: run::weights_file(JOB),
     };
-    if opts.resume {
-        let loaded = checkpoint::load(&ckpt, JOB)?;
-        let old = &loaded.sidecar;
-        if old.config != config_text || old.data_hash != data_hash {
-            return Err(Error::Checkpoint {
-                path: ckpt.join(checkpoint::SIDECAR),
-                why: format!(
-                    "was made with {} (data {}); this run has {} (data {}) — resume with the same \
-                     config and episodes, or start a new --out",
-                    if old.config == config_text {
-                        "this config"
-                    } else {
-                        "another config"
-                    },
-                    old.data_hash,
-                    if old.config == config_text {
-                        "the same config"
-                    } else {
-                        "a different config"
-                    },
-                    data_hash
-                ),
-            });
-        }
-        checkpoint::restore(&loaded, &mut opt, &mut ema)?;
-        side = Sidecar {
-            code_version: side.code_version,
-            ..loaded.sidecar.clone()
-        };
-    } else if ckpt.join(checkpoint::SIDECAR).exists() {
-        return Err(Error::Checkpoint {
-            path: ckpt,
-            why: "exists: pass --resume to continue it, or choose another --out".into(),
-        });
-    }
-    std::fs::create_dir_all(out).map_err(crate::io_err(out))?;
-    write_atomic(&out.join("job.toml"), config_text.as_bytes())?;
-    let mut log = RunLog::new(out, &TERMS, opts.resume.then_some(side.step))?;
-    let sched = Cosine {
-        peak_lr: job.optim.peak_lr,
-        warmup: job.optim.warmup_steps,
-        total: job.optim.steps,
+    let shuffler = Shuffler::new(job.seed, train.frames.len());
+    let mut task = TeacherTask {
+        job,
+        cfg,
+        net,
+        train,
+        val,
+        shuffler,
     };
-    let mut shuffler = Shuffler::new(job.seed, train_set.frames.len());
-    let end = opts
-        .stop_after
-        .map_or(job.optim.steps, |s| s.min(job.optim.steps));
-    let weights = out.join("teacher.safetensors");
-    let mut last_ckpt = Instant::now();
-    let mut window = (Instant::now(), 0u64);
-    let mut acc = (0.0f64, Terms::default(), 0u64, 0.0f64);
-    let mut last_val = None;
-    let save = |side: &Sidecar, opt: &AdamW, ema: &Ema| -> Result<()> {
-        checkpoint::save(&ckpt, side, opt, ema)?;
-        checkpoint::export_weights(&weights, opt, ema, DType::F32)?;
-        write_weights_sidecar(&weights, &cfg, side)
-    };
-    // The starting point's validation row (random or `model.init` weights), once per run.
-    if side.step == 0
-        && let Some(vs) = &val_set
-    {
-        let (l, t) = validation_loss(&net, vs, job)?;
-        log.push(Row {
-            step: 0,
-            split: "val".into(),
-            loss: l,
-            lr: sched.lr(0),
-            grad_norm: f64::NAN,
-            samples_per_s: f64::NAN,
-            terms: t.to_vec(),
-        })?;
-    }
-    while side.step < end {
-        let t0 = Instant::now();
-        let step = side.step;
-        let lr = sched.lr(step);
-        let mut loss_sum: Option<Tensor> = None;
-        let mut terms = Terms::default();
-        let b = job.optim.batch;
-        for k in 0..b {
-            let draw = step * b as u64 + k as u64;
-            let f = &train_set.frames[shuffler.get(draw)];
-            let batch = batch(
-                f,
-                &train_set,
-                Some((&job.augment, job.seed, draw)),
-                job.loss.object_weight,
-            )?;
-            let (l, t) = frame_loss(&net, &batch, &job.loss)?;
-            terms.add(&t, 1.0 / b as f64);
-            loss_sum = Some(match loss_sum {
-                None => l,
-                Some(s) => (s + l)?,
-            });
-        }
-        let loss = (loss_sum.expect("batch ≥ 1") / b as f64)?;
-        let loss_v = scalar(&loss)?;
-        if !loss_v.is_finite() {
-            return Err(Error::Invalid(format!(
-                "step {step}: the loss is {loss_v}; the last checkpoint in {} is intact",
-                ckpt.display()
-            )));
-        }
-        let mut grads = loss.backward()?;
-        let gn = if job.optim.clip_grad_norm > 0.0 {
-            clip_grad_norm(&mut grads, opt.params(), job.optim.clip_grad_norm)?
-        } else {
-            f64::NAN
-        };
-        opt.step(&grads, lr)?;
-        drop(grads);
-        ema.update(opt.params())?;
-        side.step += 1;
-        side.samples += b as u64;
-        side.ema_updates = ema.updates();
-        side.train_seconds += t0.elapsed().as_secs_f64();
-        acc.0 += loss_v;
-        acc.1.add(&terms, 1.0);
-        acc.2 += 1;
-        acc.3 += gn;
-        window.1 += b as u64;
-        let sps = window.1 as f64 / window.0.elapsed().as_secs_f64().max(1e-9);
-        progress(Progress {
-            step: side.step,
-            total: job.optim.steps,
-            loss: loss_v,
-            lr,
-            samples_per_s: sps,
-        });
-        if side.step % job.log.every.max(1) == 0 || side.step == end {
-            let n = acc.2.max(1) as f64;
-            let mut t = Terms::default();
-            t.add(&acc.1, 1.0 / n);
-            log.push(Row {
-                step: side.step,
-                split: "train".into(),
-                loss: acc.0 / n,
-                lr,
-                grad_norm: acc.3 / n,
-                samples_per_s: sps,
-                terms: t.to_vec(),
-            })?;
-            acc = (0.0, Terms::default(), 0, 0.0);
-            window = (Instant::now(), 0);
-        }
-        let validate =
-            side.step % job.log.validate_every.max(1) == 0 || side.step == job.optim.steps;
-        if validate && let Some(vs) = &val_set {
-            let (l, t) = validation_loss(&net, vs, job)?;
-            last_val = Some(l);
-            log.push(Row {
-                step: side.step,
-                split: "val".into(),
-                loss: l,
-                lr,
-                grad_norm: f64::NAN,
-                samples_per_s: f64::NAN,
-                terms: t.to_vec(),
-            })?;
-        }
-        let due = side.step % job.log.checkpoint_every.max(1) == 0
-            || last_ckpt.elapsed().as_secs_f64() >= 60.0 * job.log.checkpoint_minutes;
-        if due || side.step == end {
-            save(&side, &opt, &ema)?;
-            last_ckpt = Instant::now();
-        }
-    }
-    if !weights.exists() {
-        save(&side, &opt, &ema)?;
-    }
-    Ok(Summary {
-        step: side.step,
-        train_seconds: side.train_seconds,
-        samples: side.samples,
-        last_val_loss: last_val,
-        weights,
-    })
+    run::train(&spec, params, &mut task, out, opts, progress)
 }
 
 /// The mean loss over the first `log.validation_frames` validation frames (raw weights, as
@@ -796,41 +545,6 @@ fn write_weights_sidecar(weights: &Path, cfg: &VggtConfig, side: &Sidecar) -> Re
         &info_path(weights),
         &serde_json::to_vec_pretty(&info).expect("serialises"),
     )
-}
-
-/// Writes a run's EMA weights (from its checkpoint) to `out` as `dtype`, with the `.json` beside
-/// them: the file to ship (f16 halves it; the services and the evaluation load it as f32).
-pub fn export(run: &Path, out: &Path, dtype: DType) -> Result<WeightsInfo> {
-    let loaded = checkpoint::load(&run.join("checkpoint"), JOB)?;
-    let ipath = info_path(&run.join("teacher.safetensors"));
-    let info: WeightsInfo = serde_json::from_slice(
-        &std::fs::read(&ipath).map_err(crate::io_err(&ipath))?,
-    )
-    .map_err(|e| Error::Checkpoint {
-        path: ipath.clone(),
-        why: format!("not a weights description: {e}"),
-    })?;
-    if info.step != loaded.sidecar.step {
-        return Err(Error::Checkpoint {
-            path: ipath,
-            why: format!(
-                "describes step {}, the checkpoint is at step {}",
-                info.step, loaded.sidecar.step
-            ),
-        });
-    }
-    let mut tensors = std::collections::HashMap::new();
-    for (k, t) in loaded.tensors() {
-        if let Some(name) = k.strip_prefix("ema.") {
-            tensors.insert(name.to_owned(), t.to_dtype(dtype)?);
-        }
-    }
-    crate::save_tensors_atomic(&tensors, out)?;
-    write_atomic(
-        &info_path(out),
-        &serde_json::to_vec_pretty(&info).expect("serialises"),
-    )?;
-    Ok(info)
 }
 
 /// Loads exported teacher weights (architecture from the shapes, DPT taps from the `.json` beside
@@ -1040,7 +754,7 @@ pub fn evaluate(
                 "{}-{:04}-f{:03}.png",
                 f.task, f.episode_seed, f.frame
             ));
-            depth_strip(&path, f, &preds[0].0, &mean, v, h, w)?;
+            depth_strip(&path, f, &[&f.depth, &preds[0].0, &mean], v, h, w)?;
             pictures += 1;
         }
     }
@@ -1072,13 +786,13 @@ pub fn colour(t: f32) -> [u8; 3] {
     [r, g, b].map(|c| (c.clamp(0.0, 1.0) * 255.0).round() as u8)
 }
 
-/// One PNG per frame: a row per view of [RGB | rendered depth | predicted depth | per-pixel mean],
-/// the depths on one colour scale (near = warm), black where the ground truth has no depth.
-fn depth_strip(
+/// One PNG per frame: a row per view of [RGB | each of `maps`] (`[V·H·W]` depths: the teacher's
+/// evaluation passes rendered | predicted | per-pixel mean), on the rendered depth's colour scale
+/// (near = warm), black where the rendering has no depth.
+pub(crate) fn depth_strip(
     path: &Path,
     f: &GeoFrame,
-    pred: &[f32],
-    mean: &[f32],
+    maps: &[&[f32]],
     v: usize,
     h: usize,
     w: usize,
@@ -1086,7 +800,7 @@ fn depth_strip(
     let valid: Vec<f32> = f.depth.iter().copied().filter(|&d| d > 0.0).collect();
     let lo = valid.iter().copied().fold(f32::INFINITY, f32::min);
     let hi = valid.iter().copied().fold(0.0f32, f32::max);
-    let (ow, oh) = (4 * w, v * h);
+    let (ow, oh) = ((1 + maps.len()) * w, v * h);
     let mut img = vec![0u8; ow * oh * 3];
     let plane = h * w;
     for view in 0..v {
@@ -1098,9 +812,9 @@ fn depth_strip(
                     img[(row + x) * 3 + c] = f.rgb[(view * 3 + c) * plane + y * w + x];
                 }
                 let gt_valid = f.depth[i] > 0.0;
-                for (k, d) in [f.depth[i], pred[i], mean[i]].into_iter().enumerate() {
+                for (k, m) in maps.iter().enumerate() {
                     let px = if gt_valid {
-                        colour(1.0 - (d - lo) / (hi - lo).max(1e-6))
+                        colour(1.0 - (m[i] - lo) / (hi - lo).max(1e-6))
                     } else {
                         [0, 0, 0]
                     };

@@ -2,31 +2,13 @@
 //! frame, a resumed run is bit-identical to an uninterrupted one, and bad checkpoints are refused
 //! without touching anything.
 
-use r3dp_sim::{EnvConfig, Task, episode};
+mod common;
+
+use common::episodes;
 use r3dp_train::checkpoint;
 use r3dp_train::teacher::{self, RunOptions, VggtJob};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
-use std::sync::OnceLock;
-
-/// One pick-place episode at 56×28 (a 4×2 patch grid), recorded once for all tests.
-fn episodes() -> &'static Path {
-    static DIR: OnceLock<PathBuf> = OnceLock::new();
-    DIR.get_or_init(|| {
-        let dir = std::env::temp_dir().join(format!("r3dp-train-test-{}", std::process::id()));
-        let config = EnvConfig {
-            width: 56,
-            height: 28,
-            vary_light: true,
-            ..Default::default()
-        };
-        for seed in [1, 2] {
-            let path = dir.join(format!("pick-place-{seed:04}.mcap"));
-            episode::record(Task::PickPlace, seed, config, &path, || {}).unwrap();
-        }
-        dir
-    })
-}
 
 /// A tiny job over the test episodes; seed 2 is the validation split (seed % 2 == 0).
 fn job(steps: u64, stride: usize) -> VggtJob {

@@ -353,12 +353,38 @@ impl DptHead {
         Ok((points, conf))
     }
 
+    /// Depth and confidence (as [`Self::forward`]) from an S3DF / R3DF `(4 taps, S, P, 2C)`: patch
+    /// tokens only, in the head's tap order — how a TFPNet feature is decoded to depth (paper Fig. 4).
+    pub fn forward_s3df(&self, s3df: &Tensor, h: usize, w: usize) -> Result<(Tensor, Tensor)> {
+        let (taps, _, p, _) = s3df.dims4()?;
+        let grid = (h / PATCH, w / PATCH);
+        if taps != self.taps.len() || p != grid.0 * grid.1 {
+            return Err(Error::Shape {
+                model: "vggt dpt_head",
+                input: "s3df",
+                actual: s3df.dims().to_vec(),
+                expected: format!(
+                    "[{} taps, S, {} patches ({}×{}), 2C]",
+                    self.taps.len(),
+                    grid.0 * grid.1,
+                    grid.0,
+                    grid.1
+                ),
+            });
+        }
+        let patches = (0..taps)
+            .map(|k| s3df.get(k))
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        let out = self.decode(&patches, grid, h, w)?;
+        let depth = out.narrow(1, 0, 1)?.squeeze(1)?.exp()?;
+        let conf = (out.narrow(1, 1, 1)?.squeeze(1)?.exp()? + 1.0)?;
+        Ok((depth, conf))
+    }
+
     /// The raw `[S, outputs, H, W]` before the activations.
     fn forward_raw(&self, tokens: &AggregatorOutput, h: usize, w: usize) -> Result<Tensor> {
-        let (gh, gw) = tokens.grid;
-        let aspect = w as f64 / h as f64;
-        let mut levels = Vec::with_capacity(4);
-        for (k, &tap) in self.taps.iter().enumerate() {
+        let mut patches = Vec::with_capacity(4);
+        for &tap in &self.taps {
             let Some(t) = tokens.layers.get(&tap) else {
                 return Err(Error::Config {
                     model: "vggt dpt_head",
@@ -367,10 +393,25 @@ impl DptHead {
                     expected: "a layer the aggregator kept".into(),
                 });
             };
-            let (s, p, c) = t.dims3()?;
-            let x = self
-                .norm
-                .forward(&t.narrow(1, PATCH_START_IDX, p - PATCH_START_IDX)?)?;
+            let p = t.dim(1)?;
+            patches.push(t.narrow(1, PATCH_START_IDX, p - PATCH_START_IDX)?);
+        }
+        self.decode(&patches, tokens.grid, h, w)
+    }
+
+    /// The head on the patch tokens `[S, P, 2C]` of its four taps.
+    fn decode(
+        &self,
+        patches: &[Tensor],
+        (gh, gw): (usize, usize),
+        h: usize,
+        w: usize,
+    ) -> Result<Tensor> {
+        let aspect = w as f64 / h as f64;
+        let mut levels = Vec::with_capacity(4);
+        for (k, t) in patches.iter().enumerate() {
+            let (s, _, c) = t.dims3()?;
+            let x = self.norm.forward(t)?;
             let x = x.transpose(1, 2)?.reshape((s, c, gh, gw))?;
             let x = self.projects[k].forward(&x)?;
             let (_, ck, hh, ww) = x.dims4()?;

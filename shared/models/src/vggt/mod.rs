@@ -241,6 +241,33 @@ impl Vggt {
         self.run(images, keep, true)
     }
 
+    /// The S3DF of one frame: the aggregator's outputs at `taps`, patch tokens only (camera and
+    /// register tokens dropped), `(taps, S, P, 2C)` — the feature contract of TFPNet, the fuser and
+    /// [`DptHead::forward_s3df`]. `taps` ascending (the services and the trainer pass the DPT taps).
+    pub fn s3df(&self, images: &Tensor, taps: &[usize]) -> Result<Tensor> {
+        let tokens = self.aggregator.forward(images, taps)?.layers;
+        let patches = taps
+            .iter()
+            .map(|tap| {
+                let t = tokens.get(tap).ok_or_else(|| Error::Config {
+                    model: "vggt",
+                    field: "taps",
+                    value: tap.to_string(),
+                    expected: format!("layers below {}", self.cfg.depth),
+                })?;
+                Ok(t.narrow(1, PATCH_START_IDX, t.dim(1)? - PATCH_START_IDX)?)
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Tensor::stack(&patches, 0)?)
+    }
+
+    /// The DPT taps as `usize` layer indices, ascending (the S3DF taps).
+    pub fn s3df_taps(&self) -> Vec<usize> {
+        let mut t = self.cfg.dpt_taps.to_vec();
+        t.sort_unstable();
+        t
+    }
+
     fn run(&self, images: &Tensor, keep: &[usize], points: bool) -> Result<VggtOutput> {
         let mut layers: Vec<usize> = keep.iter().chain(&self.cfg.dpt_taps).copied().collect();
         layers.sort_unstable();

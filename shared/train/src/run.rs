@@ -1,0 +1,408 @@
+//! The training loop every job shares: schedule, clipping, AdamW, EMA, logging, validation,
+//! checkpoints and `--resume`. A job supplies its parameters and a [`Task`] (the loss of one sample,
+//! the validation pass, the description written beside exported weights); the loop owns the rest,
+//! so resuming, the step-0 validation row and the checkpoint cadence behave the same for the teacher
+//! VGGT and for TFPNet.
+
+use crate::checkpoint::{self, Sidecar};
+use crate::optim::{AdamW, AdamWConfig, Cosine, Ema, EmaConfig, clip_grad_norm};
+use crate::runlog::{Row, RunLog};
+use crate::{Error, Result, write_atomic};
+use candle_core::{DType, Tensor, Var};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// `[optim]` of every job config.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct OptimConfig {
+    /// Updates in the whole run (the cosine schedule's length).
+    pub steps: u64,
+    /// Samples per update.
+    pub batch: usize,
+    pub peak_lr: f64,
+    pub warmup_steps: u64,
+    /// Clip the global gradient norm to this (0 = off).
+    pub clip_grad_norm: f64,
+    pub adamw: AdamWConfig,
+    pub ema: EmaConfig,
+}
+
+impl Default for OptimConfig {
+    fn default() -> Self {
+        Self {
+            steps: 2000,
+            batch: 1,
+            peak_lr: 3e-4,
+            warmup_steps: 100,
+            clip_grad_norm: 1.0,
+            adamw: AdamWConfig {
+                weight_decay: 0.05,
+                ..AdamWConfig::default()
+            },
+            ema: EmaConfig::default(),
+        }
+    }
+}
+
+/// `[log]` of every job config.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LogConfig {
+    /// Log a training row every n updates.
+    pub every: u64,
+    /// Validation loss every n updates (and at the start and the end).
+    pub validate_every: u64,
+    /// Validation samples (spread over the split, the same ones every time).
+    pub validation_frames: usize,
+    /// Checkpoint every n updates …
+    pub checkpoint_every: u64,
+    /// … or after this many minutes since the last one, whichever comes first.
+    pub checkpoint_minutes: f64,
+}
+
+impl Default for LogConfig {
+    fn default() -> Self {
+        Self {
+            every: 10,
+            validate_every: 250,
+            validation_frames: 24,
+            checkpoint_every: 250,
+            checkpoint_minutes: 5.0,
+        }
+    }
+}
+
+/// Options of one invocation (not part of the job: they do not change the result).
+#[derive(Debug, Clone, Default)]
+pub struct RunOptions {
+    /// Continue from the run directory's checkpoint.
+    pub resume: bool,
+    /// Stop (with a checkpoint) after this update, before `optim.steps` (tests, time-boxed runs).
+    pub stop_after: Option<u64>,
+}
+
+/// Progress, for a bar.
+#[derive(Debug, Clone, Copy)]
+pub struct Progress {
+    pub step: u64,
+    pub total: u64,
+    pub loss: f64,
+    pub lr: f64,
+    pub samples_per_s: f64,
+}
+
+/// How a run ended.
+#[derive(Debug, Clone)]
+pub struct Summary {
+    pub step: u64,
+    pub train_seconds: f64,
+    pub samples: u64,
+    pub last_val_loss: Option<f64>,
+    /// The run's exported EMA weights (f32).
+    pub weights: PathBuf,
+}
+
+/// What a job is, as the loop needs it.
+pub struct Spec<'a> {
+    /// The job name in configs and checkpoints.
+    pub job: &'static str,
+    pub seed: u64,
+    /// The job config as the run used it (a resume must match it exactly).
+    pub config_text: String,
+    /// [`crate::data::hash_files`] of the training episodes.
+    pub data_hash: String,
+    pub optim: &'a OptimConfig,
+    pub log: &'a LogConfig,
+    /// Names of the per-sample terms [`Task::loss`] returns (metrics.csv columns).
+    pub terms: &'a [&'a str],
+    /// File name of the exported weights in the run directory.
+    pub weights_file: &'a str,
+}
+
+/// The job-specific half of training.
+pub trait Task {
+    /// The loss of training sample `draw` (update `step` uses draws `step·batch … +batch`), with its
+    /// terms for the log.
+    fn loss(&mut self, draw: u64) -> Result<(Tensor, Vec<f64>)>;
+    /// The validation loss and terms (raw weights, no augmentation), or `None` without a
+    /// validation split.
+    fn validate(&mut self) -> Result<Option<(f64, Vec<f64>)>>;
+    /// Writes what the exported weights are beside them (`<weights>.json`).
+    fn describe(&self, weights: &Path, side: &Sidecar) -> Result<()>;
+}
+
+fn mismatch(ckpt: &Path, old: &Sidecar, config: &str, data_hash: &str) -> Error {
+    let same = old.config == config;
+    Error::Checkpoint {
+        path: ckpt.join(checkpoint::SIDECAR),
+        why: format!(
+            "was made with {} (data {}); this run has {} (data {data_hash}) — resume with the same \
+             config and episodes, or start a new --out",
+            if same { "this config" } else { "another config" },
+            old.data_hash,
+            if same {
+                "the same config"
+            } else {
+                "a different config"
+            },
+        ),
+    }
+}
+
+/// Trains (or resumes) `params` with `task` into `out`.
+pub fn train(
+    spec: &Spec,
+    params: Vec<(String, Var)>,
+    task: &mut dyn Task,
+    out: &Path,
+    opts: &RunOptions,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<Summary> {
+    let optim = spec.optim;
+    let mut opt = AdamW::new(params, optim.adamw)?;
+    let mut ema = Ema::new(opt.params(), optim.ema)?;
+    let ckpt = out.join("checkpoint");
+    let mut side = Sidecar {
+        job: spec.job.into(),
+        step: 0,
+        seed: spec.seed,
+        data_hash: spec.data_hash.clone(),
+        code_version: checkpoint::code_version().into(),
+        config: spec.config_text.clone(),
+        train_seconds: 0.0,
+        samples: 0,
+        ema_updates: 0,
+        tensor_bytes: 0,
+        tensor_crc32: String::new(),
+    };
+    if opts.resume {
+        let loaded = checkpoint::load(&ckpt, spec.job)?;
+        let old = &loaded.sidecar;
+        if old.config != spec.config_text || old.data_hash != spec.data_hash {
+            return Err(mismatch(&ckpt, old, &spec.config_text, &spec.data_hash));
+        }
+        checkpoint::restore(&loaded, &mut opt, &mut ema)?;
+        side = Sidecar {
+            code_version: side.code_version,
+            ..loaded.sidecar.clone()
+        };
+    } else if ckpt.join(checkpoint::SIDECAR).exists() {
+        return Err(Error::Checkpoint {
+            path: ckpt,
+            why: "exists: pass --resume to continue it, or choose another --out".into(),
+        });
+    }
+    std::fs::create_dir_all(out).map_err(crate::io_err(out))?;
+    write_atomic(&out.join("job.toml"), spec.config_text.as_bytes())?;
+    let mut log = RunLog::new(out, spec.terms, opts.resume.then_some(side.step))?;
+    let sched = Cosine {
+        peak_lr: optim.peak_lr,
+        warmup: optim.warmup_steps,
+        total: optim.steps,
+    };
+    let end = opts.stop_after.map_or(optim.steps, |s| s.min(optim.steps));
+    let weights = out.join(spec.weights_file);
+    let mut last_ckpt = Instant::now();
+    let mut window = (Instant::now(), 0u64);
+    let n_terms = spec.terms.len();
+    let mut acc = (0.0f64, vec![0.0; n_terms], 0u64, 0.0f64);
+    let mut last_val = None;
+    let save = |side: &Sidecar, opt: &AdamW, ema: &Ema, task: &dyn Task| -> Result<()> {
+        checkpoint::save(&ckpt, side, opt, ema)?;
+        checkpoint::export_weights(&weights, opt, ema, DType::F32)?;
+        task.describe(&weights, side)
+    };
+    let val_row = |step: u64, lr: f64, (loss, terms): (f64, Vec<f64>)| Row {
+        step,
+        split: "val".into(),
+        loss,
+        lr,
+        grad_norm: f64::NAN,
+        samples_per_s: f64::NAN,
+        terms,
+    };
+    // The starting point's validation row (random or initial weights), once per run.
+    if side.step == 0
+        && let Some(v) = task.validate()?
+    {
+        log.push(val_row(0, sched.lr(0), v))?;
+    }
+    while side.step < end {
+        let t0 = Instant::now();
+        let step = side.step;
+        let lr = sched.lr(step);
+        let b = optim.batch;
+        let mut loss_sum: Option<Tensor> = None;
+        let mut terms = vec![0.0; n_terms];
+        for k in 0..b {
+            let (l, t) = task.loss(step * b as u64 + k as u64)?;
+            for (a, x) in terms.iter_mut().zip(&t) {
+                *a += x / b as f64;
+            }
+            loss_sum = Some(match loss_sum {
+                None => l,
+                Some(s) => (s + l)?,
+            });
+        }
+        let loss = (loss_sum.expect("batch ≥ 1") / b as f64)?;
+        let loss_v = loss.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+        if !loss_v.is_finite() {
+            return Err(Error::Invalid(format!(
+                "step {step}: the loss is {loss_v}; the last checkpoint in {} is intact",
+                ckpt.display()
+            )));
+        }
+        let mut grads = loss.backward()?;
+        let gn = if optim.clip_grad_norm > 0.0 {
+            clip_grad_norm(&mut grads, opt.params(), optim.clip_grad_norm)?
+        } else {
+            f64::NAN
+        };
+        opt.step(&grads, lr)?;
+        drop(grads);
+        ema.update(opt.params())?;
+        side.step += 1;
+        side.samples += b as u64;
+        side.ema_updates = ema.updates();
+        side.train_seconds += t0.elapsed().as_secs_f64();
+        acc.0 += loss_v;
+        for (a, x) in acc.1.iter_mut().zip(&terms) {
+            *a += x;
+        }
+        acc.2 += 1;
+        acc.3 += gn;
+        window.1 += b as u64;
+        let sps = window.1 as f64 / window.0.elapsed().as_secs_f64().max(1e-9);
+        progress(Progress {
+            step: side.step,
+            total: optim.steps,
+            loss: loss_v,
+            lr,
+            samples_per_s: sps,
+        });
+        if side.step % spec.log.every.max(1) == 0 || side.step == end {
+            let n = acc.2.max(1) as f64;
+            log.push(Row {
+                step: side.step,
+                split: "train".into(),
+                loss: acc.0 / n,
+                lr,
+                grad_norm: acc.3 / n,
+                samples_per_s: sps,
+                terms: acc.1.iter().map(|x| x / n).collect(),
+            })?;
+            acc = (0.0, vec![0.0; n_terms], 0, 0.0);
+            window = (Instant::now(), 0);
+        }
+        let validate =
+            side.step % spec.log.validate_every.max(1) == 0 || side.step == optim.steps;
+        if validate && let Some(v) = task.validate()? {
+            last_val = Some(v.0);
+            log.push(val_row(side.step, lr, v))?;
+        }
+        let due = side.step % spec.log.checkpoint_every.max(1) == 0
+            || last_ckpt.elapsed().as_secs_f64() >= 60.0 * spec.log.checkpoint_minutes;
+        if due || side.step == end {
+            save(&side, &opt, &ema, task)?;
+            last_ckpt = Instant::now();
+        }
+    }
+    if !weights.exists() {
+        save(&side, &opt, &ema, task)?;
+    }
+    Ok(Summary {
+        step: side.step,
+        train_seconds: side.train_seconds,
+        samples: side.samples,
+        last_val_loss: last_val,
+        weights,
+    })
+}
+
+/// Sets every parameter from exported weights, by name; a missing tensor or a shape that differs
+/// is an error naming it (a file of another preset must not half-load).
+pub fn init_from(params: &[(String, Var)], path: &Path) -> Result<()> {
+    let bad = |why: String| Error::Checkpoint {
+        path: path.to_owned(),
+        why,
+    };
+    let tensors = candle_core::safetensors::load(path, &candle_core::Device::Cpu)
+        .map_err(|e| bad(format!("cannot read the initial weights: {e}")))?;
+    for (name, var) in params {
+        let t = tensors
+            .get(name)
+            .ok_or_else(|| bad(format!("has no tensor {name} (model.init needs every one)")))?;
+        if t.dims() != var.dims() {
+            return Err(bad(format!(
+                "{name} has shape {:?}, the model's is {:?} (another preset?)",
+                t.dims(),
+                var.dims()
+            )));
+        }
+        var.set(&t.to_dtype(DType::F32)?)?;
+    }
+    Ok(())
+}
+
+/// The exported weights' file name in a run directory of `job`.
+pub fn weights_file(job: &str) -> &'static str {
+    match job {
+        "vggt" => "teacher.safetensors",
+        "tfpnet" => "tfpnet.safetensors",
+        _ => "weights.safetensors",
+    }
+}
+
+/// What [`export`] wrote.
+#[derive(Debug, Clone)]
+pub struct Exported {
+    pub job: String,
+    pub step: u64,
+    pub samples: u64,
+    pub train_seconds: f64,
+}
+
+/// Writes a run's EMA weights (from its checkpoint) to `out` as `dtype`, with the run's weights
+/// description (`.json`) beside them: the file to ship (f16 halves it; loaders read it as f32).
+pub fn export(run: &Path, out: &Path, dtype: DType) -> Result<Exported> {
+    let ckpt = run.join("checkpoint");
+    let spath = ckpt.join(checkpoint::SIDECAR);
+    let text = std::fs::read_to_string(&spath).map_err(|e| Error::Checkpoint {
+        path: spath.clone(),
+        why: format!("cannot read (is {} a run directory?): {e}", run.display()),
+    })?;
+    let side: Sidecar = serde_json::from_str(&text).map_err(|e| Error::Checkpoint {
+        path: spath.clone(),
+        why: format!("not a checkpoint sidecar: {e}"),
+    })?;
+    let loaded = checkpoint::load(&ckpt, &side.job)?;
+    let ipath = run.join(weights_file(&side.job)).with_extension("json");
+    let info = std::fs::read(&ipath).map_err(crate::io_err(&ipath))?;
+    let step = serde_json::from_slice::<serde_json::Value>(&info)
+        .ok()
+        .and_then(|v| v.get("step").and_then(serde_json::Value::as_u64));
+    if step != Some(loaded.sidecar.step) {
+        return Err(Error::Checkpoint {
+            path: ipath,
+            why: format!(
+                "describes step {step:?}, the checkpoint is at step {}",
+                loaded.sidecar.step
+            ),
+        });
+    }
+    let mut tensors = std::collections::HashMap::new();
+    for (k, t) in loaded.tensors() {
+        if let Some(name) = k.strip_prefix("ema.") {
+            tensors.insert(name.to_owned(), t.to_dtype(dtype)?);
+        }
+    }
+    crate::save_tensors_atomic(&tensors, out)?;
+    write_atomic(&out.with_extension("json"), &info)?;
+    Ok(Exported {
+        job: side.job,
+        step: loaded.sidecar.step,
+        samples: loaded.sidecar.samples,
+        train_seconds: loaded.sidecar.train_seconds,
+    })
+}
