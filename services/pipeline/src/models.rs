@@ -62,13 +62,27 @@ pub fn vggt(p: &Pipeline) -> Result<vggt::Vggt> {
     }
 }
 
-/// TFPNet with seeded weights.
+/// TFPNet: the trained weights `[pipeline.models] tfpnet` names (the `cpu-small` architecture for
+/// the CPU VGGT's features), or seeded weights.
 pub fn tfpnet(p: &Pipeline) -> Result<tfpnet::Tfpnet> {
     let (d, taps) = feature_shape();
-    Ok(tfpnet::Tfpnet::new(
-        &tfpnet::Config::cpu_small(d, taps),
-        weights(p, TFPNET_SEED),
-    )?)
+    let cfg = tfpnet::Config::cpu_small(d, taps);
+    match &p.models.tfpnet {
+        Some(path) => {
+            let (st, _) = r3dp_models::checkpoint::shapes(path)?;
+            let (m, _) = r3dp_models::checkpoint::load(
+                path,
+                st,
+                &tfpnet::KEY_PREFIXES,
+                &["dino.mask_token"],
+                DType::F32,
+                |vb| tfpnet::Tfpnet::new(&cfg, vb),
+            )?;
+            tracing::info!("TFPNet weights from {}", path.display());
+            Ok(m)
+        }
+        None => Ok(tfpnet::Tfpnet::new(&cfg, weights(p, TFPNET_SEED))?),
+    }
 }
 
 /// The encoder variant a pipeline runs. When every frame gets its own S3DF (naive mode; lockstep or

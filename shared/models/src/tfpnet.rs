@@ -69,6 +69,19 @@ impl Config {
     }
 }
 
+/// The top-level key prefixes of a TFPNet checkpoint (every tensor is under one of them).
+pub const KEY_PREFIXES: [&str; 9] = [
+    "dino.",
+    "frame_blocks.",
+    "global_blocks.",
+    "cross_norm.",
+    "prev_norm.",
+    "cross_attn.",
+    "mlp_norm.",
+    "mlp.",
+    "heads.",
+];
+
 /// The fast feature predictor.
 pub struct Tfpnet {
     cfg: Config,

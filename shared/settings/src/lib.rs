@@ -141,6 +141,11 @@ pub struct Models {
     /// config's folder; must be the `cpu-small` architecture. Without it VGGT has seeded weights.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub vggt: Option<PathBuf>,
+    /// Trained weights of the fast encoder's TFPNet (`r3dp train tfpnet`, then `r3dp train
+    /// export`), relative to the config's folder; the `cpu-small` architecture, distilled from the
+    /// VGGT that `vggt` names (its features are TFPNet's input). Without it TFPNet has seeded weights.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub tfpnet: Option<PathBuf>,
 }
 
 impl Default for Models {
@@ -149,6 +154,7 @@ impl Default for Models {
             preset: "cpu".into(),
             bundle: None,
             vggt: None,
+            tfpnet: None,
         }
     }
 }
@@ -304,6 +310,9 @@ impl Pipeline {
         if let Some(v) = &mut self.models.vggt {
             fix(v);
         }
+        if let Some(v) = &mut self.models.tfpnet {
+            fix(v);
+        }
     }
 
     /// Applies command-line overrides and checks the result again; on an error the settings are left
@@ -411,17 +420,24 @@ impl Pipeline {
                 ),
             ));
         }
-        if let Some(v) = &m.vggt
-            && !v.is_file()
-        {
-            return Err(bad(
-                "pipeline.models.vggt",
-                format!(
-                    "VGGT weights {} do not exist (make them with `r3dp train vggt` and `r3dp train \
-                     export`)",
-                    v.display()
-                ),
-            ));
+        for (key, path, job) in [
+            ("pipeline.models.vggt", &m.vggt, ("VGGT", "vggt")),
+            ("pipeline.models.tfpnet", &m.tfpnet, ("TFPNet", "tfpnet")),
+        ] {
+            if let Some(v) = path
+                && !v.is_file()
+            {
+                return Err(bad(
+                    key,
+                    format!(
+                        "{} weights {} do not exist (make them with `r3dp train {}` and `r3dp train \
+                         export`)",
+                        job.0,
+                        v.display(),
+                        job.1
+                    ),
+                ));
+            }
         }
         if let Some(b) = &m.bundle {
             if !b.is_file() {
@@ -682,6 +698,11 @@ mod tests {
         assert!(e.message.contains("do not exist"), "{e}");
         std::fs::write(dir.path().join("teacher.safetensors"), b"x").unwrap();
         p.validate().unwrap();
+        let mut p = Pipeline::from_toml("[pipeline.models]\ntfpnet = \"fast.safetensors\"\n").unwrap();
+        p.resolve_paths(dir.path());
+        let e = p.validate().unwrap_err();
+        assert_eq!(e.key, "pipeline.models.tfpnet");
+        assert!(e.message.contains("r3dp train tfpnet"), "{e}");
     }
 
     #[test]

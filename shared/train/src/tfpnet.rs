@@ -610,17 +610,7 @@ pub fn load_weights(weights: &Path) -> Result<(Tfpnet, TfpnetInfo)> {
     let (net, _) = r3dp_models::checkpoint::load(
         weights,
         st,
-        &[
-            "dino.",
-            "frame_blocks.",
-            "global_blocks.",
-            "cross_norm.",
-            "prev_norm.",
-            "cross_attn.",
-            "mlp_norm.",
-            "mlp.",
-            "heads.",
-        ],
+        &r3dp_models::tfpnet::KEY_PREFIXES,
         &["dino.mask_token"],
         DType::F32,
         |vb| Tfpnet::new(&cfg, vb),
