@@ -48,7 +48,10 @@ pub fn train_vggt(a: TrainArgs) -> Result<i32> {
         }
     };
     set_threads(job.threads);
-    let out = a.out.clone().unwrap_or_else(|| PathBuf::from("runs/train/vggt"));
+    let out = a
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from("runs/train/vggt"));
     let bar = bar("vggt", job.optim.steps, a.no_progress);
     let summary = teacher::train(&job, &out, &options(&a), &mut |p| tick(&bar, p))?;
     bar.finish();
@@ -113,7 +116,10 @@ pub fn train_tfpnet(a: TrainArgs) -> Result<i32> {
         }
     };
     set_threads(job.threads);
-    let out = a.out.clone().unwrap_or_else(|| PathBuf::from("runs/train/tfpnet"));
+    let out = a
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from("runs/train/tfpnet"));
     let mut on_cache = |done: usize, total: usize, computed: bool| {
         if computed && !a.no_progress {
             eprint!("\rteacher features: {done}/{total} episodes");

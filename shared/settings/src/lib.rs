@@ -698,7 +698,8 @@ mod tests {
         assert!(e.message.contains("do not exist"), "{e}");
         std::fs::write(dir.path().join("teacher.safetensors"), b"x").unwrap();
         p.validate().unwrap();
-        let mut p = Pipeline::from_toml("[pipeline.models]\ntfpnet = \"fast.safetensors\"\n").unwrap();
+        let mut p =
+            Pipeline::from_toml("[pipeline.models]\ntfpnet = \"fast.safetensors\"\n").unwrap();
         p.resolve_paths(dir.path());
         let e = p.validate().unwrap_err();
         assert_eq!(e.key, "pipeline.models.tfpnet");

@@ -78,10 +78,11 @@ impl GeoSet {
         let mut out: Vec<std::ops::Range<usize>> = Vec::with_capacity(self.episodes.len());
         for (i, f) in self.frames.iter().enumerate() {
             match out.last_mut() {
-                Some(r) if {
-                    let p = &self.frames[r.start];
-                    p.task == f.task && p.episode_seed == f.episode_seed
-                } =>
+                Some(r)
+                    if {
+                        let p = &self.frames[r.start];
+                        p.task == f.task && p.episode_seed == f.episode_seed
+                    } =>
                 {
                     r.end = i + 1
                 }

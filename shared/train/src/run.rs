@@ -139,7 +139,11 @@ fn mismatch(ckpt: &Path, old: &Sidecar, config: &str, data_hash: &str) -> Error 
         why: format!(
             "was made with {} (data {}); this run has {} (data {data_hash}) — resume with the same \
              config and episodes, or start a new --out",
-            if same { "this config" } else { "another config" },
+            if same {
+                "this config"
+            } else {
+                "another config"
+            },
             old.data_hash,
             if same {
                 "the same config"
@@ -295,8 +299,7 @@ pub fn train(
             acc = (0.0, vec![0.0; n_terms], 0, 0.0);
             window = (Instant::now(), 0);
         }
-        let validate =
-            side.step % spec.log.validate_every.max(1) == 0 || side.step == optim.steps;
+        let validate = side.step % spec.log.validate_every.max(1) == 0 || side.step == optim.steps;
         if validate && let Some(v) = task.validate()? {
             last_val = Some(v.0);
             log.push(val_row(side.step, lr, v))?;

@@ -257,7 +257,11 @@ impl Teacher {
 }
 
 /// A frame's images `[V, 3, H, W]` in [0, 1], jittered with `rng` when given.
-fn images(f: &GeoFrame, set: &GeoSet, jitter: Option<(&ColorJitter, &mut impl Rng)>) -> Result<Tensor> {
+fn images(
+    f: &GeoFrame,
+    set: &GeoSet,
+    jitter: Option<(&ColorJitter, &mut impl Rng)>,
+) -> Result<Tensor> {
     let (v, h, w) = (set.views, set.height, set.width);
     let x = match jitter {
         Some((j, rng)) => j.apply(&f.rgb, v, Some(rng)),
@@ -272,9 +276,10 @@ pub fn cache_path(root: &Path, key: &str, file: &Path) -> Result<PathBuf> {
     let stem = file
         .file_stem()
         .map_or_else(|| "episode".into(), |s| s.to_string_lossy().into_owned());
-    Ok(root
-        .join(key)
-        .join(format!("{stem}-{:08x}.safetensors", crc32fast::hash(&bytes))))
+    Ok(root.join(key).join(format!(
+        "{stem}-{:08x}.safetensors",
+        crc32fast::hash(&bytes)
+    )))
 }
 
 /// The teacher's S3DF of every frame of every episode of `set`, `[F, taps, V, P, 2C]` f16 per
@@ -309,7 +314,11 @@ pub fn features(
             None => {
                 let per_frame = set.frames[r.clone()]
                     .iter()
-                    .map(|f| Ok(teacher.s3df(&images(f, set, None::<(_, &mut rand_chacha::ChaCha8Rng)>)?)?.to_dtype(DType::F16)?))
+                    .map(|f| {
+                        Ok(teacher
+                            .s3df(&images(f, set, None::<(_, &mut rand_chacha::ChaCha8Rng)>)?)?
+                            .to_dtype(DType::F16)?)
+                    })
                     .collect::<Result<Vec<_>>>()?;
                 let t = Tensor::stack(&per_frame, 0)?;
                 let mut m = std::collections::HashMap::new();
@@ -407,7 +416,9 @@ impl Featured {
             .iter()
             .position(|r| r.contains(&i))
             .expect("a frame of the set");
-        Ok(self.s3df[e].get(i - self.ranges[e].start)?.to_dtype(DType::F32)?)
+        Ok(self.s3df[e]
+            .get(i - self.ranges[e].start)?
+            .to_dtype(DType::F32)?)
     }
 
     /// Inputs and targets of the sequence `idx`, jittered (one draw for the sequence) if asked.
@@ -441,7 +452,12 @@ struct DistillTask<'a> {
 }
 
 impl DistillTask<'_> {
-    fn loss_of(&self, data: &Featured, idx: &[usize], jitter: Option<(&ColorJitter, u64, u64)>) -> Result<(Tensor, Vec<f64>)> {
+    fn loss_of(
+        &self,
+        data: &Featured,
+        idx: &[usize],
+        jitter: Option<(&ColorJitter, u64, u64)>,
+    ) -> Result<(Tensor, Vec<f64>)> {
         let (imgs, targets) = data.sequence(idx, jitter)?;
         let (loss, steps) = rollout_loss(&self.net, &targets[0], &imgs, &targets)?;
         let terms = steps
@@ -518,7 +534,12 @@ pub struct TfpnetInfo {
 }
 
 /// Loads `set`'s teacher features, reporting progress on stderr-free `on_episode`.
-fn featured(teacher: &Teacher, set: GeoSet, root: &Path, on: &mut dyn FnMut(usize, usize, bool)) -> Result<Featured> {
+fn featured(
+    teacher: &Teacher,
+    set: GeoSet,
+    root: &Path,
+    on: &mut dyn FnMut(usize, usize, bool),
+) -> Result<Featured> {
     let s3df = features(teacher, &set, root, on)?;
     Ok(Featured {
         ranges: set.episode_ranges(),
@@ -548,7 +569,13 @@ pub fn train(
             let f = featured(&teacher, vs, &job.teacher.cache, on_cache)?;
             let n = job.log.validation_frames.max(1) as u64;
             let seqs = (0..n)
-                .map(|i| sample(&mut stream(job.seed, "validation", i), &f.ranges, &job.sequence))
+                .map(|i| {
+                    sample(
+                        &mut stream(job.seed, "validation", i),
+                        &f.ranges,
+                        &job.sequence,
+                    )
+                })
                 .collect::<Result<Vec<_>>>()?;
             Some((f, seqs))
         }
@@ -557,7 +584,9 @@ pub fn train(
     let (d, taps) = teacher.feature_shape();
     let cfg = preset(&job.model.preset, d, taps.clone())?;
     let (net, params) = build(&cfg, job.seed)?;
-    let terms: Vec<String> = (0..job.sequence.frames).map(|k| format!("step_{k}")).collect();
+    let terms: Vec<String> = (0..job.sequence.frames)
+        .map(|k| format!("step_{k}"))
+        .collect();
     let term_refs: Vec<&str> = terms.iter().map(String::as_str).collect();
     let spec = run::Spec {
         job: JOB,
@@ -706,7 +735,11 @@ impl AbsRel {
         }
     }
     fn get(&self) -> f64 {
-        if self.n == 0.0 { f64::NAN } else { self.sum / self.n }
+        if self.n == 0.0 {
+            f64::NAN
+        } else {
+            self.sum / self.n
+        }
     }
 }
 
@@ -737,7 +770,13 @@ pub fn evaluate(
     for (e, r) in data.ranges.iter().enumerate() {
         let n = r.len();
         let imgs = (r.clone())
-            .map(|i| images(&data.set.frames[i], &data.set, None::<(_, &mut rand_chacha::ChaCha8Rng)>))
+            .map(|i| {
+                images(
+                    &data.set.frames[i],
+                    &data.set,
+                    None::<(_, &mut rand_chacha::ChaCha8Rng)>,
+                )
+            })
             .collect::<Result<Vec<_>>>()?;
         let s3df: Vec<Tensor> = (r.clone()).map(|i| data.target(i)).collect::<Result<_>>()?;
         // No key frame: G(0, I), once per frame.
@@ -771,7 +810,9 @@ pub fn evaluate(
             let g = *g;
             let picture_t = (pictures < opts.png.as_ref().map_or(0, |p| p.1) && n > 8)
                 .then(|| 8usize.saturating_sub(g));
-            for t in (0..n.saturating_sub(g)).filter(|t| t % opts.depth_stride.max(1) == 0 || Some(*t) == picture_t) {
+            for t in (0..n.saturating_sub(g))
+                .filter(|t| t % opts.depth_stride.max(1) == 0 || Some(*t) == picture_t)
+            {
                 let u = t + g;
                 let gt = &data.set.frames[r.start + u].depth;
                 if !teacher_depth.contains_key(&u) {
@@ -814,7 +855,12 @@ pub fn evaluate(
         gaps: gap_cos
             .iter_mut()
             .enumerate()
-            .map(|(i, c)| (i + 1, [stats(&mut c[0]), stats(&mut c[1]), stats(&mut c[2])]))
+            .map(|(i, c)| {
+                (
+                    i + 1,
+                    [stats(&mut c[0]), stats(&mut c[1]), stats(&mut c[2])],
+                )
+            })
             .collect(),
         rollout: roll_cos
             .iter_mut()
@@ -876,7 +922,10 @@ pub fn markdown(r: &TfpnetReport) -> String {
         if r.teacher_key == r.distilled_from {
             String::new()
         } else {
-            format!(" (**TFPNet was distilled from another teacher, {}**)", r.distilled_from)
+            format!(
+                " (**TFPNet was distilled from another teacher, {}**)",
+                r.distilled_from
+            )
         }
     ));
     s
@@ -937,7 +986,12 @@ mod tests {
         // Two tokens: parallel (cos 1) and orthogonal (cos 0); the loss is mean(1 − cos) = 0.5.
         let a = Tensor::new(&[[[[1.0f32, 2.0], [1.0, 0.0]]]], &Device::Cpu).unwrap();
         let b = Tensor::new(&[[[[2.0f32, 4.0], [0.0, 3.0]]]], &Device::Cpu).unwrap();
-        let c = cosine(&a, &b).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let c = cosine(&a, &b)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
         assert!((c[0] - 1.0).abs() < 1e-6 && c[1].abs() < 1e-6, "{c:?}");
         let l = cosine_loss(&a, &b).unwrap().to_scalar::<f32>().unwrap();
         assert!((l - 0.5).abs() < 1e-6, "{l}");

@@ -53,19 +53,24 @@ fn a_new_teacher_invalidates_the_cache() {
     let (fa, ca) = run(&ta);
     assert_eq!(ca, vec![true, true], "a cold cache computes every episode");
     let (fa2, ca2) = run(&ta);
-    assert_eq!(ca2, vec![false, false], "the same teacher reads its cache back");
+    assert_eq!(
+        ca2,
+        vec![false, false],
+        "the same teacher reads its cache back"
+    );
     let (fb, cb) = run(&tb);
     assert_eq!(cb, vec![true, true], "another teacher recomputes");
     for ((x, y), z) in fa.iter().zip(&fa2).zip(&fb) {
         let d = |p: &candle_core::Tensor, q: &candle_core::Tensor| {
-            (p.to_dtype(candle_core::DType::F32).unwrap() - q.to_dtype(candle_core::DType::F32).unwrap())
-                .unwrap()
-                .abs()
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap()
+            (p.to_dtype(candle_core::DType::F32).unwrap()
+                - q.to_dtype(candle_core::DType::F32).unwrap())
+            .unwrap()
+            .abs()
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
         };
         assert_eq!(d(x, y), 0.0);
         assert!(d(x, z) > 0.0, "two teachers gave the same features");
@@ -115,8 +120,14 @@ checkpoint_every = 20
     );
     let job = TfpnetJob::parse(Path::new("tfpnet.toml"), &text).unwrap();
     let out = tmp.path().join("run");
-    let s = tfpnet::train(&job, &out, &RunOptions::default(), &mut |_, _, _| {}, &mut |_| {})
-        .unwrap();
+    let s = tfpnet::train(
+        &job,
+        &out,
+        &RunOptions::default(),
+        &mut |_, _, _| {},
+        &mut |_| {},
+    )
+    .unwrap();
     assert_eq!(s.step, 40);
     let csv = std::fs::read_to_string(out.join("metrics.csv")).unwrap();
     let val: Vec<f64> = csv

@@ -116,7 +116,7 @@ impl Config {
             768 => 12,
             1024 => 16,
             1536 => 24,
-            d => d / 64,
+            d => (d / 64).max(1),
         };
         let regs = shapes
             .get("aggregator.patch_embed.register_tokens")
