@@ -46,15 +46,7 @@ fn weights(p: &Pipeline, model_seed: u64) -> candle_nn::VarBuilder<'static> {
 pub fn vggt(p: &Pipeline) -> Result<vggt::Vggt> {
     match &p.models.vggt {
         Some(path) => {
-            let (st, _) = r3dp_models::checkpoint::shapes(path)?;
-            let (m, skipped) = r3dp_models::checkpoint::load(
-                path,
-                st,
-                &["aggregator.", "depth_head."],
-                &["aggregator.patch_embed.mask_token"],
-                DType::F32,
-                |vb| vggt::Vggt::new(&vggt_config(), vb),
-            )?;
+            let (m, skipped) = vggt::Vggt::load(path, &vggt_config())?;
             tracing::info!(skipped, "VGGT weights from {}", path.display());
             Ok(m)
         }
@@ -69,15 +61,7 @@ pub fn tfpnet(p: &Pipeline) -> Result<tfpnet::Tfpnet> {
     let cfg = tfpnet::Config::cpu_small(d, taps);
     match &p.models.tfpnet {
         Some(path) => {
-            let (st, _) = r3dp_models::checkpoint::shapes(path)?;
-            let (m, _) = r3dp_models::checkpoint::load(
-                path,
-                st,
-                &tfpnet::KEY_PREFIXES,
-                &["dino.mask_token"],
-                DType::F32,
-                |vb| tfpnet::Tfpnet::new(&cfg, vb),
-            )?;
+            let m = tfpnet::Tfpnet::load(path, &cfg)?;
             tracing::info!("TFPNet weights from {}", path.display());
             Ok(m)
         }

@@ -25,6 +25,32 @@ pub struct TrainArgs {
     no_progress: bool,
 }
 
+impl TrainArgs {
+    /// `--out`, or `runs/train/<job>`.
+    fn out_dir(&self, job: &str) -> PathBuf {
+        self.out
+            .clone()
+            .unwrap_or_else(|| Path::new("runs/train").join(job))
+    }
+}
+
+/// Reads and parses the job config; `None` (the error printed) when the config is invalid, which
+/// the command turns into exit code 2. An unreadable file is an error.
+fn read_job<J>(
+    a: &TrainArgs,
+    parse: impl FnOnce(&Path, &str) -> r3dp_train::Result<J>,
+) -> Result<Option<J>> {
+    let text = std::fs::read_to_string(&a.config)
+        .with_context(|| format!("reading {}", a.config.display()))?;
+    match parse(&a.config, &text) {
+        Ok(j) => Ok(Some(j)),
+        Err(e) => {
+            eprintln!("error: {e}");
+            Ok(None)
+        }
+    }
+}
+
 /// Sets the kernel threads before any candle or rayon work (both read `RAYON_NUM_THREADS` once).
 fn set_threads(n: usize) {
     if n > 0 {
@@ -38,20 +64,11 @@ fn set_threads(n: usize) {
 
 /// `r3dp train vggt`. Returns the exit code (2: bad config).
 pub fn train_vggt(a: TrainArgs) -> Result<i32> {
-    let text = std::fs::read_to_string(&a.config)
-        .with_context(|| format!("reading {}", a.config.display()))?;
-    let job = match VggtJob::parse(&a.config, &text) {
-        Ok(j) => j,
-        Err(e) => {
-            eprintln!("error: {e}");
-            return Ok(2);
-        }
+    let Some(job) = read_job(&a, VggtJob::parse)? else {
+        return Ok(2);
     };
     set_threads(job.threads);
-    let out = a
-        .out
-        .clone()
-        .unwrap_or_else(|| PathBuf::from("runs/train/vggt"));
+    let out = a.out_dir("vggt");
     let bar = bar("vggt", job.optim.steps, a.no_progress);
     let summary = teacher::train(&job, &out, &options(&a), &mut |p| tick(&bar, p))?;
     bar.finish();
@@ -106,20 +123,11 @@ fn report(job: &str, summary: &r3dp_train::run::Summary) {
 
 /// `r3dp train tfpnet`. Returns the exit code (2: bad config).
 pub fn train_tfpnet(a: TrainArgs) -> Result<i32> {
-    let text = std::fs::read_to_string(&a.config)
-        .with_context(|| format!("reading {}", a.config.display()))?;
-    let job = match TfpnetJob::parse(&a.config, &text) {
-        Ok(j) => j,
-        Err(e) => {
-            eprintln!("error: {e}");
-            return Ok(2);
-        }
+    let Some(job) = read_job(&a, TfpnetJob::parse)? else {
+        return Ok(2);
     };
     set_threads(job.threads);
-    let out = a
-        .out
-        .clone()
-        .unwrap_or_else(|| PathBuf::from("runs/train/tfpnet"));
+    let out = a.out_dir("tfpnet");
     let mut on_cache = |done: usize, total: usize, computed: bool| {
         if computed && !a.no_progress {
             eprint!("\rteacher features: {done}/{total} episodes");

@@ -131,6 +131,22 @@ impl Tfpnet {
         })
     }
 
+    /// Loads trained weights (`r3dp train export`) by key name into the architecture `cfg`: every
+    /// tensor must be there with its shape and every key under [`KEY_PREFIXES`] used, except
+    /// `dino.mask_token` (DINOv2's masked pre-training token, never read here).
+    pub fn load(path: &std::path::Path, cfg: &Config) -> Result<Self> {
+        let (st, _) = crate::checkpoint::shapes(path)?;
+        let (net, _) = crate::checkpoint::load(
+            path,
+            st,
+            &KEY_PREFIXES,
+            &["dino.mask_token"],
+            candle_core::DType::F32,
+            |vb| Self::new(cfg, vb),
+        )?;
+        Ok(net)
+    }
+
     /// The architecture.
     pub fn config(&self) -> &Config {
         &self.cfg

@@ -8,7 +8,8 @@ use crate::checkpoint::{self, Sidecar};
 use crate::optim::{AdamW, AdamWConfig, Cosine, Ema, EmaConfig, clip_grad_norm};
 use crate::runlog::{Row, RunLog};
 use crate::{Error, Result, write_atomic};
-use candle_core::{DType, Tensor, Var};
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::{VarBuilder, VarMap};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -118,6 +119,66 @@ pub struct Spec<'a> {
     pub terms: &'a [&'a str],
     /// File name of the exported weights in the run directory.
     pub weights_file: &'a str,
+}
+
+impl<'a> Spec<'a> {
+    /// A job's spec: the config text is `config` serialised (what `--resume` compares), the
+    /// weights file the job's [`weights_file`].
+    pub fn new(
+        job: &'static str,
+        config: &impl serde::Serialize,
+        seed: u64,
+        data_hash: String,
+        optim: &'a OptimConfig,
+        log: &'a LogConfig,
+        terms: &'a [&'a str],
+    ) -> Self {
+        Self {
+            job,
+            seed,
+            config_text: toml::to_string(config).expect("a job config serialises"),
+            data_hash,
+            optim,
+            log,
+            terms,
+            weights_file: weights_file(job),
+        }
+    }
+}
+
+/// Builds a network on seeded initial weights ([`r3dp_nn::seeded_vars`]: candle's CPU generator
+/// cannot be seeded); the network and its parameters by name, for the loop.
+pub fn seeded_params<M, E>(
+    seed: u64,
+    new: impl FnOnce(VarBuilder<'static>) -> std::result::Result<M, E>,
+) -> Result<(M, Vec<(String, Var)>)>
+where
+    Error: From<E>,
+{
+    let vm = VarMap::new();
+    let net = new(r3dp_nn::seeded_vars(seed, &vm, DType::F32, &Device::Cpu))?;
+    let params = vm
+        .data()
+        .lock()
+        .expect("varmap lock")
+        .iter()
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect();
+    Ok((net, params))
+}
+
+/// Reads the description written beside exported weights (`<weights>.json`, see
+/// [`Task::describe`]); `what` names the expected kind in the error.
+pub fn read_description<T: serde::de::DeserializeOwned>(weights: &Path, what: &str) -> Result<T> {
+    let path = weights.with_extension("json");
+    let text = std::fs::read_to_string(&path).map_err(|e| Error::Checkpoint {
+        path: path.clone(),
+        why: format!("cannot read the weights' description: {e}"),
+    })?;
+    serde_json::from_str(&text).map_err(|e| Error::Checkpoint {
+        path,
+        why: format!("not a {what} weights description: {e}"),
+    })
 }
 
 /// The job-specific half of training.

@@ -15,7 +15,6 @@ use crate::data::{self, ColorJitter, GeoFrame, GeoSet, Shuffler, Split};
 pub use crate::run::{LogConfig, OptimConfig, Progress, RunOptions, Summary};
 use crate::{Error, Result, run, stream, write_atomic};
 use candle_core::{DType, Device, Tensor, Var};
-use candle_nn::VarMap;
 use r3dp_models::vggt::{Config as VggtConfig, Vggt};
 use std::path::{Path, PathBuf};
 
@@ -401,19 +400,7 @@ fn frame_loss(net: &Vggt, b: &Batch, cfg: &LossConfig) -> Result<(Tensor, Terms)
 
 /// Builds the teacher with seeded initial weights; its parameters by name.
 pub fn build(cfg: &VggtConfig, seed: u64) -> Result<(Vggt, Vec<(String, Var)>)> {
-    let vm = VarMap::new();
-    let net = Vggt::new(
-        cfg,
-        r3dp_nn::seeded_vars(seed, &vm, DType::F32, &Device::Cpu),
-    )?;
-    let params = vm
-        .data()
-        .lock()
-        .expect("varmap lock")
-        .iter()
-        .map(|(k, v)| (k.clone(), v.clone()))
-        .collect();
-    Ok((net, params))
+    run::seeded_params(seed, |vb| Vggt::new(cfg, vb))
 }
 
 /// The teacher's half of the loop: one two-view frame per sample.
@@ -472,16 +459,7 @@ pub fn train(
     if let Some(init) = &job.model.init {
         run::init_from(&params, init)?;
     }
-    let spec = run::Spec {
-        job: JOB,
-        seed: job.seed,
-        config_text: toml::to_string(job).expect("a job serialises"),
-        data_hash,
-        optim: &job.optim,
-        log: &job.log,
-        terms: &TERMS,
-        weights_file: run::weights_file(JOB),
-    };
+    let spec = run::Spec::new(JOB, job, job.seed, data_hash, &job.optim, &job.log, &TERMS);
     let shuffler = Shuffler::new(job.seed, train.frames.len());
     let mut task = TeacherTask {
         job,
@@ -550,30 +528,11 @@ fn write_weights_sidecar(weights: &Path, cfg: &VggtConfig, side: &Sidecar) -> Re
 /// Loads exported teacher weights (architecture from the shapes, DPT taps from the `.json` beside
 /// them), with the point head when `points` and the file has one.
 pub fn load_weights(weights: &Path, points: bool) -> Result<(Vggt, WeightsInfo)> {
-    let ipath = info_path(weights);
-    let text = std::fs::read_to_string(&ipath).map_err(|e| Error::Checkpoint {
-        path: ipath.clone(),
-        why: format!("cannot read the weights' description: {e}"),
-    })?;
-    let info: WeightsInfo = serde_json::from_str(&text).map_err(|e| Error::Checkpoint {
-        path: ipath.clone(),
-        why: format!("not a weights description: {e}"),
-    })?;
-    let (st, shapes) = r3dp_models::checkpoint::shapes(weights)?;
+    let info: WeightsInfo = run::read_description(weights, "teacher")?;
+    let (_, shapes) = r3dp_models::checkpoint::shapes(weights)?;
     let mut cfg = VggtConfig::from_shapes(&shapes, info.dpt_taps)?;
     cfg.point_head = points && shapes.contains_key("point_head.projects.0.weight");
-    let mut prefixes = vec!["aggregator.", "depth_head."];
-    if cfg.point_head {
-        prefixes.push("point_head.");
-    }
-    let (net, _) = r3dp_models::checkpoint::load(
-        weights,
-        st,
-        &prefixes,
-        &["aggregator.patch_embed.mask_token"],
-        DType::F32,
-        |vb| Vggt::new(&cfg, vb),
-    )?;
+    let (net, _) = Vggt::load(weights, &cfg)?;
     Ok((net, info))
 }
 

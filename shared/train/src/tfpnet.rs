@@ -11,6 +11,8 @@
 //!   consecutive frames), each gap drawn independently;
 //! - TFPNet's DINOv2 starts from scratch, not from the teacher's: the CPU presets differ in width
 //!   (TFPNet 96, the teacher's patch embed 128), so there is nothing of the right shape to copy;
+//! - the residual heads start at zero (`model.zero_heads`): the untrained network is *reuse*, the
+//!   baseline it has to beat, so no update is spent undoing a random head's noise;
 //! - colour jitter (one draw per sequence) on TFPNet's input only; the targets are the teacher's
 //!   features of the clean frames.
 //!
@@ -24,7 +26,6 @@ use crate::data::{self, ColorJitter, GeoFrame, GeoSet, Split};
 pub use crate::run::{LogConfig, OptimConfig, Progress, RunOptions, Summary};
 use crate::{Error, Result, run, stream, write_atomic};
 use candle_core::{DType, Device, Tensor, Var};
-use candle_nn::VarMap;
 use r3dp_models::tfpnet::{Config as TfpnetConfig, Tfpnet};
 use r3dp_models::vggt::Vggt;
 use rand::Rng;
@@ -78,6 +79,10 @@ pub struct TeacherConfig {
 pub struct ModelConfig {
     /// `cpu-small` (the pipeline's TFPNet) or `tiny` (tests).
     pub preset: String,
+    /// Start the per-tap residual heads at zero, so the untrained network serves the previous
+    /// feature unchanged (*reuse*) and training starts from the baseline it has to beat; `false`
+    /// draws them like every other linear layer. The paper does not say (README § Training).
+    pub zero_heads: bool,
 }
 
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -128,6 +133,7 @@ impl Default for ModelConfig {
     fn default() -> Self {
         Self {
             preset: "cpu-small".into(),
+            zero_heads: true,
         }
     }
 }
@@ -192,20 +198,19 @@ pub fn preset(name: &str, feature_dim: usize, taps: Vec<u32>) -> Result<TfpnetCo
     }
 }
 
-/// Builds TFPNet with seeded initial weights; its parameters by name.
-pub fn build(cfg: &TfpnetConfig, seed: u64) -> Result<(Tfpnet, Vec<(String, Var)>)> {
-    let vm = VarMap::new();
-    let net = Tfpnet::new(
-        cfg,
-        r3dp_nn::seeded_vars(seed, &vm, DType::F32, &Device::Cpu),
-    )?;
-    let params = vm
-        .data()
-        .lock()
-        .expect("varmap lock")
-        .iter()
-        .map(|(k, v)| (k.clone(), v.clone()))
-        .collect();
+/// Builds TFPNet with seeded initial weights (the heads zero when `zero_heads`); its parameters
+/// by name.
+pub fn build(
+    cfg: &TfpnetConfig,
+    seed: u64,
+    zero_heads: bool,
+) -> Result<(Tfpnet, Vec<(String, Var)>)> {
+    let (net, params) = run::seeded_params(seed, |vb| Tfpnet::new(cfg, vb))?;
+    if zero_heads {
+        for (_, v) in params.iter().filter(|(k, _)| k.starts_with("heads.")) {
+            v.set(&v.zeros_like()?)?;
+        }
+    }
     Ok((net, params))
 }
 
@@ -411,11 +416,9 @@ struct Featured {
 impl Featured {
     /// The teacher's S3DF of frame `i` of the set, f32.
     fn target(&self, i: usize) -> Result<Tensor> {
-        let e = self
-            .ranges
-            .iter()
-            .position(|r| r.contains(&i))
-            .expect("a frame of the set");
+        // The ranges are the episodes in order, contiguous: a binary search.
+        let e = self.ranges.partition_point(|r| r.end <= i);
+        assert!(self.ranges[e].contains(&i), "frame {i} of the set");
         Ok(self.s3df[e]
             .get(i - self.ranges[e].start)?
             .to_dtype(DType::F32)?)
@@ -583,21 +586,14 @@ pub fn train(
     };
     let (d, taps) = teacher.feature_shape();
     let cfg = preset(&job.model.preset, d, taps.clone())?;
-    let (net, params) = build(&cfg, job.seed)?;
+    let (net, params) = build(&cfg, job.seed, job.model.zero_heads)?;
     let terms: Vec<String> = (0..job.sequence.frames)
         .map(|k| format!("step_{k}"))
         .collect();
     let term_refs: Vec<&str> = terms.iter().map(String::as_str).collect();
-    let spec = run::Spec {
-        job: JOB,
-        seed: job.seed,
-        config_text: toml::to_string(job).expect("a job serialises"),
-        data_hash,
-        optim: &job.optim,
-        log: &job.log,
-        terms: &term_refs,
-        weights_file: run::weights_file(JOB),
-    };
+    let spec = run::Spec::new(
+        JOB, job, job.seed, data_hash, &job.optim, &job.log, &term_refs,
+    );
     let info = TfpnetInfo {
         job: JOB.into(),
         preset: job.model.preset.clone(),
@@ -625,25 +621,9 @@ pub fn train(
 
 /// Loads exported TFPNet weights (architecture from the `.json` beside them).
 pub fn load_weights(weights: &Path) -> Result<(Tfpnet, TfpnetInfo)> {
-    let ipath = weights.with_extension("json");
-    let text = std::fs::read_to_string(&ipath).map_err(|e| Error::Checkpoint {
-        path: ipath.clone(),
-        why: format!("cannot read the weights' description: {e}"),
-    })?;
-    let info: TfpnetInfo = serde_json::from_str(&text).map_err(|e| Error::Checkpoint {
-        path: ipath.clone(),
-        why: format!("not a TFPNet weights description: {e}"),
-    })?;
+    let info: TfpnetInfo = run::read_description(weights, "TFPNet")?;
     let cfg = preset(&info.preset, info.feature_dim, info.taps.clone())?;
-    let (st, _) = r3dp_models::checkpoint::shapes(weights)?;
-    let (net, _) = r3dp_models::checkpoint::load(
-        weights,
-        st,
-        &r3dp_models::tfpnet::KEY_PREFIXES,
-        &["dino.mask_token"],
-        DType::F32,
-        |vb| Tfpnet::new(&cfg, vb),
-    )?;
+    let net = Tfpnet::load(weights, &cfg)?;
     Ok((net, info))
 }
 
@@ -934,6 +914,7 @@ pub fn markdown(r: &TfpnetReport) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use candle_nn::VarMap;
     use r3dp_nn::gradcheck::{check, randn_f64, randn_var_f64};
 
     fn tiny(feature_dim: usize) -> TfpnetConfig {
@@ -979,6 +960,46 @@ mod tests {
             .unwrap();
             assert!(r.max_rel_err < 1e-4, "{h}×{w}: {r:?}");
         }
+    }
+
+    /// With `zero_heads` the untrained network is exactly *reuse* (its output is the previous
+    /// feature, bit for bit), yet the heads get a gradient, so the first update leaves it.
+    #[test]
+    fn zero_heads_start_at_reuse_and_can_leave_it() {
+        let (net, params) = build(&tiny(8), 3, true).unwrap();
+        let prev = Tensor::randn(0f32, 1.0, (2, 2, 6, 8), &Device::Cpu).unwrap();
+        let img = Tensor::rand(0f32, 1.0, (2, 3, 28, 42), &Device::Cpu).unwrap();
+        let out = net.forward(&prev, &img).unwrap();
+        let diff = (&out - &prev).unwrap().abs().unwrap().max_all().unwrap();
+        assert_eq!(diff.to_scalar::<f32>().unwrap(), 0.0);
+        let target = Tensor::randn(0f32, 1.0, (2, 2, 6, 8), &Device::Cpu).unwrap();
+        let grads = cosine_loss(&out, &target).unwrap().backward().unwrap();
+        let head = params
+            .iter()
+            .find(|(k, _)| k.starts_with("heads.") && k.ends_with("weight"))
+            .unwrap();
+        let g = grads.get(head.1.as_tensor()).unwrap();
+        let norm = g
+            .sqr()
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(norm > 0.0, "{}: no gradient", head.0);
+        // Without zero heads the untrained network moves the feature.
+        let (drawn, _) = build(&tiny(8), 3, false).unwrap();
+        let moved = (drawn.forward(&prev, &img).unwrap() - &prev).unwrap();
+        assert!(
+            moved
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+                > 0.0
+        );
     }
 
     #[test]

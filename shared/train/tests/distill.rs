@@ -100,6 +100,10 @@ weights = "{}"
 cache = "{}"
 [model]
 preset = "tiny"
+# Drawn heads: the untrained loss is far above reuse, so a few updates must show learning. With
+# zero heads (the default) the tiny network starts at reuse, which 40 updates of a width-16
+# network do not beat on a random teacher (the unit test checks that start instead).
+zero_heads = false
 [sequence]
 frames = 3
 max_gap = 2

@@ -225,6 +225,26 @@ impl Vggt {
         })
     }
 
+    /// Loads a checkpoint in the official key layout into the architecture `cfg`: `aggregator.*`,
+    /// `depth_head.*` and, when `cfg.point_head`, `point_head.*`, each tensor present with its shape
+    /// and none under them unused except `aggregator.patch_embed.mask_token` (DINOv2's masked
+    /// pre-training token). Other keys (camera and track heads) are skipped; returns their number.
+    pub fn load(path: &std::path::Path, cfg: &Config) -> Result<(Self, usize)> {
+        let (st, _) = crate::checkpoint::shapes(path)?;
+        let mut prefixes = vec!["aggregator.", "depth_head."];
+        if cfg.point_head {
+            prefixes.push("point_head.");
+        }
+        crate::checkpoint::load(
+            path,
+            st,
+            &prefixes,
+            &["aggregator.patch_embed.mask_token"],
+            candle_core::DType::F32,
+            |vb| Self::new(cfg, vb),
+        )
+    }
+
     /// The architecture.
     pub fn config(&self) -> &Config {
         &self.cfg
