@@ -621,7 +621,7 @@ impl CustomOp2 for ChannelBias {
                 .for_each(|(i, p)| {
                     let v = b[i % c];
                     for o in p {
-                        *o = *o + v;
+                        *o += v;
                     }
                 });
             y

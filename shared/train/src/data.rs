@@ -105,8 +105,8 @@ impl Split {
     fn keeps(self, seed: u64, modulo: u64) -> bool {
         match self {
             Self::All => true,
-            Self::Validation => modulo > 0 && seed % modulo == 0,
-            Self::Train => modulo == 0 || seed % modulo != 0,
+            Self::Validation => modulo > 0 && seed.is_multiple_of(modulo),
+            Self::Train => modulo == 0 || !seed.is_multiple_of(modulo),
         }
     }
 }

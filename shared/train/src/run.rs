@@ -346,7 +346,7 @@ pub fn train(
             lr,
             samples_per_s: sps,
         });
-        if side.step % spec.log.every.max(1) == 0 || side.step == end {
+        if side.step.is_multiple_of(spec.log.every.max(1)) || side.step == end {
             let n = acc.2.max(1) as f64;
             log.push(Row {
                 step: side.step,
@@ -360,12 +360,13 @@ pub fn train(
             acc = (0.0, vec![0.0; n_terms], 0, 0.0);
             window = (Instant::now(), 0);
         }
-        let validate = side.step % spec.log.validate_every.max(1) == 0 || side.step == optim.steps;
+        let validate =
+            side.step.is_multiple_of(spec.log.validate_every.max(1)) || side.step == optim.steps;
         if validate && let Some(v) = task.validate()? {
             last_val = Some(v.0);
             log.push(val_row(side.step, lr, v))?;
         }
-        let due = side.step % spec.log.checkpoint_every.max(1) == 0
+        let due = side.step.is_multiple_of(spec.log.checkpoint_every.max(1))
             || last_ckpt.elapsed().as_secs_f64() >= 60.0 * spec.log.checkpoint_minutes;
         if due || side.step == end {
             save(&side, &opt, &ema, task)?;

@@ -141,10 +141,10 @@ impl VggtJob {
         if job.optim.steps == 0 || job.optim.batch == 0 {
             return Err(bad("optim.steps and optim.batch must be at least 1".into()));
         }
-        if !(job.optim.peak_lr > 0.0)
+        if (job.optim.peak_lr.is_nan() || job.optim.peak_lr <= 0.0)
             || job.loss.gradient_scales > 8
             || job.loss.alpha < 0.0
-            || !(job.loss.object_weight > 0.0)
+            || (job.loss.object_weight.is_nan() || job.loss.object_weight <= 0.0)
         {
             return Err(bad(
                 "optim.peak_lr must be > 0, loss.gradient_scales ≤ 8, loss.alpha ≥ 0, \

@@ -29,6 +29,7 @@ use candle_core::{DType, Device, Tensor, Var};
 use r3dp_models::tfpnet::{Config as TfpnetConfig, Tfpnet};
 use r3dp_models::vggt::Vggt;
 use rand::Rng;
+use std::collections::hash_map::Entry;
 use std::ops::Range;
 use std::path::{Path, PathBuf};
 
@@ -162,7 +163,11 @@ impl TfpnetJob {
                 job.job
             )));
         }
-        if job.optim.steps == 0 || job.optim.batch == 0 || !(job.optim.peak_lr > 0.0) {
+        if job.optim.steps == 0
+            || job.optim.batch == 0
+            || job.optim.peak_lr.is_nan()
+            || job.optim.peak_lr <= 0.0
+        {
             return Err(bad(
                 "optim.steps and optim.batch must be at least 1, optim.peak_lr > 0".into(),
             ));
@@ -795,13 +800,11 @@ pub fn evaluate(
             {
                 let u = t + g;
                 let gt = &data.set.frames[r.start + u].depth;
-                if !teacher_depth.contains_key(&u) {
-                    let d = decode(&s3df[u])?;
-                    teacher_depth.insert(u, d);
+                if let Entry::Vacant(e) = teacher_depth.entry(u) {
+                    e.insert(decode(&s3df[u])?);
                 }
-                if !teacher_depth.contains_key(&t) {
-                    let d = decode(&s3df[t])?;
-                    teacher_depth.insert(t, d);
+                if let Entry::Vacant(e) = teacher_depth.entry(t) {
+                    e.insert(decode(&s3df[t])?);
                 }
                 let td = &teacher_depth[&u];
                 let fd = decode(&net.forward(&s3df[t], &imgs[u])?)?;
@@ -1034,7 +1037,12 @@ mod tests {
             }
             assert!(r.contains(idx.last().unwrap()), "{idx:?} leaves {r:?}");
         }
-        let e = sample(&mut stream(1, "sequence", 0), &[0..3], &seq).unwrap_err();
+        let e = sample(
+            &mut stream(1, "sequence", 0),
+            std::slice::from_ref(&(0..3)),
+            &seq,
+        )
+        .unwrap_err();
         assert!(e.to_string().contains("longest 3 frames"), "{e}");
     }
 

@@ -138,8 +138,7 @@ fn bad_checkpoints_are_refused_and_nothing_is_overwritten() {
     };
     let err = |j: &VggtJob| {
         teacher::train(j, dir.path(), &resume, &mut |_| {})
-            .err()
-            .expect("refused")
+            .expect_err("refused")
             .to_string()
     };
 
