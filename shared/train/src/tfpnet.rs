@@ -918,7 +918,7 @@ pub fn markdown(r: &TfpnetReport) -> String {
 mod tests {
     use super::*;
     use candle_nn::VarMap;
-    use r3dp_nn::gradcheck::{check, randn_f64, randn_var_f64};
+    use r3dp_nn::gradcheck::{check, max_abs_diff, randn_f64, randn_var_f64};
 
     fn tiny(feature_dim: usize) -> TfpnetConfig {
         let mut c = preset("tiny", feature_dim, vec![1, 3]).unwrap();
@@ -973,8 +973,11 @@ mod tests {
         let prev = Tensor::randn(0f32, 1.0, (2, 2, 6, 8), &Device::Cpu).unwrap();
         let img = Tensor::rand(0f32, 1.0, (2, 3, 28, 42), &Device::Cpu).unwrap();
         let out = net.forward(&prev, &img).unwrap();
-        let diff = (&out - &prev).unwrap().abs().unwrap().max_all().unwrap();
-        assert_eq!(diff.to_scalar::<f32>().unwrap(), 0.0);
+        let diff = |a: &Tensor, b: &Tensor| {
+            let f64 = |t: &Tensor| t.to_dtype(DType::F64).unwrap();
+            max_abs_diff(&f64(a), &f64(b)).unwrap()
+        };
+        assert_eq!(diff(&out, &prev), 0.0);
         let target = Tensor::randn(0f32, 1.0, (2, 2, 6, 8), &Device::Cpu).unwrap();
         let grads = cosine_loss(&out, &target).unwrap().backward().unwrap();
         let head = params
@@ -992,17 +995,7 @@ mod tests {
         assert!(norm > 0.0, "{}: no gradient", head.0);
         // Without zero heads the untrained network moves the feature.
         let (drawn, _) = build(&tiny(8), 3, false).unwrap();
-        let moved = (drawn.forward(&prev, &img).unwrap() - &prev).unwrap();
-        assert!(
-            moved
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap()
-                > 0.0
-        );
+        assert!(diff(&drawn.forward(&prev, &img).unwrap(), &prev) > 0.0);
     }
 
     #[test]
