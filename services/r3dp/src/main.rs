@@ -101,8 +101,8 @@ enum TrainCmd {
     Vggt(train_cmd::TrainArgs),
     /// The fast system: TFPNet distilled from the frozen teacher over 4-frame roll-outs.
     Tfpnet(train_cmd::TrainArgs),
-    /// The policies (#17): not implemented yet.
-    Policy(train_cmd::TrainArgs),
+    /// A policy of the paper's ablation table (dp-single … r3dp) on one task's expert episodes.
+    Policy(train_cmd::TrainPolicyArgs),
     /// Write a run's EMA weights as the file to ship (optionally f16).
     Export(train_cmd::ExportArgs),
 }
@@ -114,6 +114,9 @@ enum EvalCmd {
     /// TFPNet's cosine to the teacher versus gap and roll-out length, against reuse and no key
     /// frame, and its features decoded to depth.
     Tfpnet(train_cmd::EvalTfpnetArgs),
+    /// A policy's success rate in closed loop in the simulator (Wilson 95 % interval), with
+    /// eval_info.json and a roll-out GIF.
+    Policy(train_cmd::EvalPolicyArgs),
 }
 
 #[derive(Subcommand)]
@@ -154,17 +157,18 @@ fn main() {
                 Ok(code) => std::process::exit(code),
                 Err(e) => Err(e),
             },
-            TrainCmd::Policy(_) => {
-                eprintln!(
-                    "error: `r3dp train policy` is not implemented yet (issue #17); \
-                     `r3dp train vggt` and `r3dp train tfpnet` are"
-                );
-                std::process::exit(2);
-            }
+            TrainCmd::Policy(a) => match train_cmd::train_policy(a) {
+                Ok(code) => std::process::exit(code),
+                Err(e) => Err(e),
+            },
         },
         Cmd::Eval { cmd } => match cmd {
             EvalCmd::Vggt(a) => train_cmd::eval_vggt(a),
             EvalCmd::Tfpnet(a) => train_cmd::eval_tfpnet(a),
+            EvalCmd::Policy(a) => match train_cmd::eval_policy(a) {
+                Ok(code) => std::process::exit(code),
+                Err(e) => Err(e),
+            },
         },
         Cmd::Camera(a) => r3dp_pipeline::camera::run(a),
         Cmd::SlowEncoder(a) => r3dp_pipeline::slow_encoder::run(a),

@@ -1,6 +1,10 @@
 //! `r3dp train <job>` and `r3dp eval <job>`: thin wrappers over `r3dp-train`.
 
 use anyhow::{Context, Result, bail};
+use r3dp_models::policy::Variant;
+use r3dp_sim::Task;
+use r3dp_train::closed_loop;
+use r3dp_train::policy::{self, PolicyJob, PolicyNet};
 use r3dp_train::teacher::{self, RunOptions, VggtJob};
 use r3dp_train::tfpnet::{self, TfpnetJob};
 use std::path::{Path, PathBuf};
@@ -37,12 +41,12 @@ impl TrainArgs {
 /// Reads and parses the job config; `None` (the error printed) when the config is invalid, which
 /// the command turns into exit code 2. An unreadable file is an error.
 fn read_job<J>(
-    a: &TrainArgs,
+    config: &Path,
     parse: impl FnOnce(&Path, &str) -> r3dp_train::Result<J>,
 ) -> Result<Option<J>> {
-    let text = std::fs::read_to_string(&a.config)
-        .with_context(|| format!("reading {}", a.config.display()))?;
-    match parse(&a.config, &text) {
+    let text =
+        std::fs::read_to_string(config).with_context(|| format!("reading {}", config.display()))?;
+    match parse(config, &text) {
         Ok(j) => Ok(Some(j)),
         Err(e) => {
             eprintln!("error: {e}");
@@ -64,7 +68,7 @@ fn set_threads(n: usize) {
 
 /// `r3dp train vggt`. Returns the exit code (2: bad config).
 pub fn train_vggt(a: TrainArgs) -> Result<i32> {
-    let Some(job) = read_job(&a, VggtJob::parse)? else {
+    let Some(job) = read_job(&a.config, VggtJob::parse)? else {
         return Ok(2);
     };
     set_threads(job.threads);
@@ -81,6 +85,152 @@ fn options(a: &TrainArgs) -> RunOptions {
         resume: a.resume,
         stop_after: a.stop_after,
     }
+}
+
+#[derive(clap::Args)]
+pub struct TrainPolicyArgs {
+    /// Which row of the paper's ablation table: dp-single, dp-multi, dp-vggt, dp-vggt-mvff, r3dp.
+    #[arg(long)]
+    variant: String,
+    /// The task the demonstrations are of: pick-place, stack-blocks, handover.
+    #[arg(long)]
+    task: String,
+    /// Everything else (`configs/train/policy.toml`, every key commented there); `variant` and
+    /// `task` in it are overridden by the flags.
+    #[arg(long, default_value = "configs/train/policy.toml")]
+    config: PathBuf,
+    /// Run directory. Default: runs/train/policy-<variant>-<task>.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Continue from the run directory's checkpoint (same config and episodes), bit for bit.
+    #[arg(long)]
+    resume: bool,
+    /// Stop after this update (with a checkpoint), before the config's step count.
+    #[arg(long)]
+    stop_after: Option<u64>,
+    /// No progress bar (for logs and CI).
+    #[arg(long)]
+    no_progress: bool,
+}
+
+/// `r3dp train policy`. Returns the exit code (2: bad config or flags).
+pub fn train_policy(a: TrainPolicyArgs) -> Result<i32> {
+    let Some(mut job) = read_job(&a.config, PolicyJob::parse)? else {
+        return Ok(2);
+    };
+    let flags = (|| -> r3dp_train::Result<()> {
+        job.variant = Variant::parse(&a.variant)?;
+        job.task = Task::parse(&a.task)?;
+        job.check(&a.config)
+    })();
+    if let Err(e) = flags {
+        eprintln!("error: {e}");
+        return Ok(2);
+    }
+    set_threads(job.threads);
+    let name = format!("policy-{}-{}", job.variant.name(), job.task.name());
+    let out = a
+        .out
+        .clone()
+        .unwrap_or_else(|| Path::new("runs/train").join(&name));
+    let mut on_features = |done: usize, total: usize, computed: bool| {
+        if computed && !a.no_progress {
+            eprint!("\r3-D features: {done}/{total} episodes");
+        }
+    };
+    let bar = bar(&name, job.optim.steps, a.no_progress);
+    let opts = RunOptions {
+        resume: a.resume,
+        stop_after: a.stop_after,
+    };
+    let summary = policy::train(&job, &out, &opts, &mut on_features, &mut |p| tick(&bar, p))?;
+    bar.finish();
+    report(&name, &summary);
+    Ok(0)
+}
+
+#[derive(clap::Args)]
+pub struct EvalPolicyArgs {
+    /// Exported policy weights (`<run>/weights.safetensors` or a shipped file, with its `.json`).
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// The task to run (the policy's own).
+    #[arg(long)]
+    task: String,
+    /// Closed-loop episodes.
+    #[arg(long, default_value_t = 100)]
+    episodes: usize,
+    /// The first episode seed (the seeds must not overlap the training episodes').
+    #[arg(long)]
+    seed_start: u64,
+    /// R3DP: policy inferences per key frame (default: the τ it was trained with).
+    #[arg(long)]
+    tau: Option<u64>,
+    /// Write eval_info.json, the table (eval.md) and the GIF here.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Episodes in the GIF (0: none).
+    #[arg(long, default_value_t = 2)]
+    gif_episodes: usize,
+    /// Kernel threads (0 = every core).
+    #[arg(long, default_value_t = 0)]
+    threads: usize,
+}
+
+/// `r3dp eval policy`. Returns the exit code (2: bad flags or seeds).
+pub fn eval_policy(a: EvalPolicyArgs) -> Result<i32> {
+    set_threads(a.threads);
+    let task = match Task::parse(&a.task) {
+        Ok(t) => t,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return Ok(2);
+        }
+    };
+    let net = PolicyNet::load(&a.checkpoint)?;
+    let opts = closed_loop::EvalOptions {
+        task,
+        episodes: a.episodes,
+        seed_start: a.seed_start,
+        tau: a.tau,
+        gif: a
+            .out
+            .as_ref()
+            .filter(|_| a.gif_episodes > 0)
+            .map(|d| d.join("rollout.gif")),
+        gif_episodes: a.gif_episodes,
+    };
+    if let Err(e) = closed_loop::check_seeds(&net, &opts) {
+        eprintln!("error: {e}");
+        return Ok(2);
+    }
+    let info = closed_loop::evaluate(&a.checkpoint, &net, &opts, &mut |d, n, r| {
+        eprint!(
+            "\repisode {d}/{n}: seed {} {} in {} steps   ",
+            r.seed,
+            if r.success { "success" } else { "failure" },
+            r.steps
+        );
+    })?;
+    eprintln!();
+    let md = format!(
+        "`r3dp eval policy --checkpoint {} --task {} --episodes {} --seed-start {}{}`\n\n{}",
+        a.checkpoint.display(),
+        task,
+        a.episodes,
+        a.seed_start,
+        a.tau.map_or(String::new(), |t| format!(" --tau {t}")),
+        closed_loop::markdown(&info)
+    );
+    print!("{md}");
+    if let Some(out) = &a.out {
+        r3dp_train::write_atomic(&out.join("eval.md"), md.as_bytes())?;
+        r3dp_train::write_atomic(
+            &out.join("eval_info.json"),
+            &serde_json::to_vec_pretty(&info)?,
+        )?;
+    }
+    Ok(0)
 }
 
 fn bar(job: &str, steps: u64, hidden: bool) -> indicatif::ProgressBar {
@@ -123,7 +273,7 @@ fn report(job: &str, summary: &r3dp_train::run::Summary) {
 
 /// `r3dp train tfpnet`. Returns the exit code (2: bad config).
 pub fn train_tfpnet(a: TrainArgs) -> Result<i32> {
-    let Some(job) = read_job(&a, TfpnetJob::parse)? else {
+    let Some(job) = read_job(&a.config, TfpnetJob::parse)? else {
         return Ok(2);
     };
     set_threads(job.threads);

@@ -105,6 +105,37 @@ mod tests {
         assert_eq!(x, vec![0.0, 5.0, 4.0, 5.0, 2.0, 5.0]);
     }
 
+    /// Diffusion Policy's `_fit(mode="limits", output_max=1, output_min=-1, range_eps=1e-4)` on a
+    /// fixture of three action rows and of proprio rows with a constant dimension:
+    /// `scale = 2 / (max − min)`, `offset = −1 − scale·min`; a dimension whose range is below
+    /// `range_eps` gets `scale = 1`, `offset = −min` (`(output_max + output_min) / 2 − min`).
+    #[test]
+    fn limits_match_diffusion_policy_on_a_fixture() {
+        // Actions: x in [−0.1, 0.3], grip in {0, 1}.
+        let actions = [0.3, 1.0, -0.1, 0.0, 0.1, 1.0];
+        let n = MinMaxNormalizer::fit(&actions, 2).unwrap();
+        let close = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-6);
+        assert!(close(&n.scale, &[5.0, 2.0]), "{:?}", n.scale);
+        assert!(close(&n.offset, &[-0.5, -1.0]), "{:?}", n.offset);
+        let mut x = actions.to_vec();
+        n.normalize(&mut x);
+        assert!(close(&x, &[1.0, 1.0, -1.0, -1.0, 0.0, 1.0]), "{x:?}");
+        n.unnormalize(&mut x);
+        assert!(close(&x, &actions), "{x:?}");
+        // Proprio: z constant at 0.12 (range 0 < 1e-4), gap in [0.2, 1.0].
+        let proprio = [0.12, 0.2, 0.12, 1.0, 0.12 + 5e-5, 0.6];
+        let p = MinMaxNormalizer::fit(&proprio, 2).unwrap();
+        assert!(
+            close(&p.scale, &[1.0, 2.5]) && close(&p.offset, &[-0.12, -1.5]),
+            "{p:?}"
+        );
+        let mut y = proprio.to_vec();
+        p.normalize(&mut y);
+        assert!(close(&y, &[0.0, -1.0, 0.0, 1.0, 5e-5, 0.0]), "{y:?}");
+        p.unnormalize(&mut y);
+        assert!(close(&y, &proprio), "{y:?}");
+    }
+
     #[test]
     fn bad_limits_are_errors() {
         assert!(MinMaxNormalizer::from_limits(&[1.0], &[0.0]).is_err());

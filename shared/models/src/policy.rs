@@ -32,8 +32,8 @@ pub const N_OBS_STEPS: usize = 1;
 /// Steps of each chunk that are executed.
 pub const N_ACTION_STEPS: usize = 8;
 
-/// The compared systems.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Deserialize)]
+/// The compared systems, named as the paper's ablation table names them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Variant {
     /// Diffusion Policy, head camera only.
@@ -49,6 +49,50 @@ pub enum Variant {
 }
 
 impl Variant {
+    /// Every variant, in the ablation table's row order.
+    pub const ALL: [Variant; 5] = [
+        Variant::DpSingle,
+        Variant::DpMulti,
+        Variant::DpVggt,
+        Variant::DpVggtMvff,
+        Variant::R3dp,
+    ];
+
+    /// The command-line and config name (`dp-single`, …, `r3dp`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Variant::DpSingle => "dp-single",
+            Variant::DpMulti => "dp-multi",
+            Variant::DpVggt => "dp-vggt",
+            Variant::DpVggtMvff => "dp-vggt-mvff",
+            Variant::R3dp => "r3dp",
+        }
+    }
+
+    /// The row name in the paper's ablation table.
+    pub fn paper_name(self) -> &'static str {
+        match self {
+            Variant::DpSingle => "DP-single",
+            Variant::DpMulti => "DP-multi",
+            Variant::DpVggt => "DP+VGGT",
+            Variant::DpVggtMvff => "DP+VGGT+MVFF",
+            Variant::R3dp => "R3DP",
+        }
+    }
+
+    /// Parses [`Variant::name`]; the error lists the names.
+    pub fn parse(name: &str) -> Result<Self> {
+        Self::ALL
+            .into_iter()
+            .find(|v| v.name() == name)
+            .ok_or_else(|| Error::Config {
+                model: "policy",
+                field: "variant",
+                value: name.to_owned(),
+                expected: Self::ALL.map(Variant::name).join(", "),
+            })
+    }
+
     /// Whether the encoder needs 3-D tokens.
     pub fn uses_3d(self) -> bool {
         matches!(self, Variant::DpVggt | Variant::DpVggtMvff | Variant::R3dp)
@@ -141,31 +185,74 @@ impl ObsEncoder {
         feat3d: Option<&Tensor>,
         geometry: Option<(&Prope, &Cameras)>,
     ) -> Result<Tensor> {
-        let v = images.dim(0)?;
-        if v != self.cfg.views {
+        let feats: Vec<&Tensor> = feat3d.into_iter().collect();
+        let cams: Vec<&Cameras> = geometry.map(|(_, c)| c).into_iter().collect();
+        self.encode_batch(
+            images,
+            feat3d.map(|_| &feats[..]),
+            geometry.map(|(p, _)| (p, &cams[..])),
+        )
+    }
+
+    /// A batch of `B` observations: `images` `(B·V, 3, H, W)` (observation-major), per observation
+    /// its `feat3d` and (for the geometric variants) cameras, sharing one PRoPE table. The 2-D
+    /// encoder runs once over the whole batch. Returns `(B, embedding_dim)`; row `b` equals
+    /// [`ObsEncoder::encode`] of observation `b` alone.
+    pub fn encode_batch(
+        &self,
+        images: &Tensor,
+        feat3d: Option<&[&Tensor]>,
+        geometry: Option<(&Prope, &[&Cameras])>,
+    ) -> Result<Tensor> {
+        let n = images.dim(0)?;
+        let v = self.cfg.views;
+        if n == 0 || !n.is_multiple_of(v) {
             return Err(Error::Shape {
                 model: "obs_encoder",
                 input: "images",
                 actual: images.dims().to_vec(),
-                expected: format!("{} views", self.cfg.views),
+                expected: format!("a positive multiple of {v} views"),
             });
         }
+        let b = n / v;
         match (&self.fuser, self.cfg.variant) {
-            (_, Variant::DpSingle) => Ok(self.resnet.pooled(&images.narrow(0, 0, 1)?)?),
+            (_, Variant::DpSingle) => {
+                let (_, c, h, w) = images.dims4()?;
+                let first = images.reshape((b, v, c, h, w))?.narrow(1, 0, 1)?;
+                Ok(self.resnet.pooled(&first.reshape((b, c, h, w))?)?)
+            }
             (None, _) => Ok(self
                 .resnet
                 .pooled(images)?
-                .reshape((1, v * self.resnet.feature_dim()))?),
+                .reshape((b, v * self.resnet.feature_dim()))?),
             (Some(f), _) => {
-                let Some(feat3d) = feat3d else {
+                let Some(feat3d) = feat3d.filter(|f| f.len() == b) else {
                     return Err(Error::Config {
                         model: "obs_encoder",
                         field: "variant",
                         value: format!("{:?}", self.cfg.variant),
-                        expected: "3-D tokens for this variant".into(),
+                        expected: format!("3-D tokens for each of the {b} observations"),
                     });
                 };
-                f.forward(&self.resnet.tokens(images)?, feat3d, geometry)
+                let tokens = self.resnet.tokens(images)?;
+                let rows = (0..b)
+                    .map(|i| {
+                        let geo = match geometry {
+                            Some((p, cams)) if cams.len() == b => Some((p, cams[i])),
+                            Some(_) => {
+                                return Err(Error::Config {
+                                    model: "obs_encoder",
+                                    field: "geometry",
+                                    value: "cameras".into(),
+                                    expected: format!("one camera set per observation ({b})"),
+                                });
+                            }
+                            None => None,
+                        };
+                        f.forward(&tokens.narrow(0, i * v, v)?, feat3d[i], geo)
+                    })
+                    .collect::<Result<Vec<_>>>()?;
+                Ok(Tensor::cat(&rows, 0)?)
             }
         }
     }
@@ -210,6 +297,31 @@ impl Policy {
             normalizer,
             horizon,
         })
+    }
+
+    /// The normaliser that maps actions to and from the unit box.
+    pub fn normalizer(&self) -> &MinMaxNormalizer {
+        &self.normalizer
+    }
+
+    /// The scheduler.
+    pub fn ddim(&self) -> &Ddim {
+        &self.ddim
+    }
+
+    /// Diffusion Policy's training loss (`compute_loss`): the normalised action chunks `x0`
+    /// `(B, horizon, A)` noised to `timesteps` with `noise`, and the mean squared error of the
+    /// U-Net's noise prediction given `cond` `(B, global_cond_dim)` (epsilon prediction).
+    pub fn loss(
+        &self,
+        x0: &Tensor,
+        cond: &Tensor,
+        noise: &Tensor,
+        timesteps: &[usize],
+    ) -> Result<Tensor> {
+        let noisy = self.ddim.add_noise(x0, noise, timesteps)?;
+        let pred = self.unet.forward(&noisy, timesteps, cond)?;
+        Ok((pred - noise)?.sqr()?.mean_all()?)
     }
 
     /// Samples an action chunk `(horizon, action_dim)` for `cond` `(1, global_cond_dim)` from the noise of
@@ -281,6 +393,81 @@ mod tests {
             assert_eq!(out.dims(), &[1, dim], "{v:?}");
         }
         assert!(enc(Variant::R3dp).encode(&images, None, None).is_err());
+    }
+
+    #[test]
+    fn a_batch_encodes_row_by_row_as_single_observations() {
+        let cam = |tx: f64| crate::prope::Camera {
+            k: [[50.0, 0.0, 32.0], [0.0, 50.0, 32.0], [0.0, 0.0, 1.0]],
+            t_cw: [
+                [1.0, 0.0, 0.0, tx],
+                [0.0, 1.0, 0.0, 0.0],
+                [0.0, 0.0, 1.0, 1.0],
+                [0.0, 0.0, 0.0, 1.0],
+            ],
+        };
+        let dev = &Device::Cpu;
+        let images = Tensor::from_vec(
+            r3dp_nn::init::randn_f32(1, 4 * 3 * 64 * 64),
+            (4, 3, 64, 64),
+            dev,
+        )
+        .unwrap()
+        .affine(0.1, 0.5)
+        .unwrap();
+        let feats: Vec<Tensor> = (0..2)
+            .map(|i| {
+                Tensor::from_vec(
+                    r3dp_nn::init::randn_f32(10 + i, 2 * 2 * 16 * 8),
+                    (2, 2, 16, 8),
+                    dev,
+                )
+                .unwrap()
+            })
+            .collect();
+        let cams: Vec<Cameras> = [0.0, 0.3]
+            .iter()
+            .map(|&t| Cameras::new(&[vec![cam(0.0), cam(t)]], 64, 64, DType::F32, dev).unwrap())
+            .collect();
+        for v in Variant::ALL {
+            let e = enc(v);
+            let prope = e.prope_for(64, 64).unwrap();
+            let f: Vec<&Tensor> = feats.iter().collect();
+            let c: Vec<&Cameras> = cams.iter().collect();
+            let batch = e
+                .encode_batch(&images, Some(&f), prope.as_ref().map(|p| (p, &c[..])))
+                .unwrap();
+            for b in 0..2 {
+                let one = e
+                    .encode(
+                        &images.narrow(0, 2 * b, 2).unwrap(),
+                        Some(&feats[b]),
+                        prope.as_ref().map(|p| (p, &cams[b])),
+                    )
+                    .unwrap();
+                let diff = (batch.narrow(0, b, 1).unwrap() - one)
+                    .unwrap()
+                    .abs()
+                    .unwrap()
+                    .max_all()
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap();
+                assert!(diff < 1e-5, "{v:?} row {b}: {diff}");
+            }
+        }
+    }
+
+    #[test]
+    fn variants_parse_their_names_and_the_error_lists_them() {
+        for v in Variant::ALL {
+            assert_eq!(Variant::parse(v.name()).unwrap(), v);
+        }
+        let e = Variant::parse("dp-3d").unwrap_err().to_string();
+        assert!(
+            e.contains("dp-3d") && e.contains("dp-single, dp-multi, dp-vggt, dp-vggt-mvff, r3dp"),
+            "{e}"
+        );
     }
 
     #[test]

@@ -14,12 +14,19 @@
 //! - [`tfpnet`]: the fast system, TFPNet distilled from the frozen teacher over roll-outs, with a
 //!   teacher-feature cache, and its evaluation against reusing the key frame's S3DF.
 //!
+//! - [`policy`]: the five policies of the paper's ablation table, trained by behaviour cloning with
+//!   Diffusion Policy's recipe; [`features`]: their frozen 3-D tokens (teacher, or teacher + TFPNet
+//!   on the fast–slow schedule), cached; [`closed_loop`]: success rates in the simulator.
+//!
 //! Determinism: every random draw comes from a ChaCha stream keyed by (job seed, purpose, step or
 //! epoch), so a run's batches and augmentations do not depend on where it was resumed.
 
 pub mod checkpoint;
+pub mod closed_loop;
 pub mod data;
+pub mod features;
 pub mod optim;
+pub mod policy;
 pub mod run;
 pub mod runlog;
 pub mod teacher;

@@ -186,6 +186,26 @@ pub trait Task {
     /// The loss of training sample `draw` (update `step` uses draws `step·batch … +batch`), with its
     /// terms for the log.
     fn loss(&mut self, draw: u64) -> Result<(Tensor, Vec<f64>)>;
+    /// The mean loss and terms of one update's draws. The default averages [`Task::loss`] draw by
+    /// draw; a job whose network batches cheaply (the policies) computes the batch at once.
+    fn batch_loss(&mut self, draws: std::ops::Range<u64>) -> Result<(Tensor, Vec<f64>)> {
+        let b = (draws.end - draws.start).max(1) as f64;
+        let mut loss_sum: Option<Tensor> = None;
+        let mut terms: Vec<f64> = Vec::new();
+        for draw in draws {
+            let (l, t) = self.loss(draw)?;
+            terms.resize(t.len().max(terms.len()), 0.0);
+            for (a, x) in terms.iter_mut().zip(&t) {
+                *a += x / b;
+            }
+            loss_sum = Some(match loss_sum {
+                None => l,
+                Some(s) => (s + l)?,
+            });
+        }
+        let sum = loss_sum.ok_or_else(|| Error::Invalid("an update of no samples".into()))?;
+        Ok(((sum / b)?, terms))
+    }
     /// The validation loss and terms (raw weights, no augmentation), or `None` without a
     /// validation split.
     fn validate(&mut self) -> Result<Option<(f64, Vec<f64>)>>;
@@ -298,19 +318,9 @@ pub fn train(
         let step = side.step;
         let lr = sched.lr(step);
         let b = optim.batch;
-        let mut loss_sum: Option<Tensor> = None;
-        let mut terms = vec![0.0; n_terms];
-        for k in 0..b {
-            let (l, t) = task.loss(step * b as u64 + k as u64)?;
-            for (a, x) in terms.iter_mut().zip(&t) {
-                *a += x / b as f64;
-            }
-            loss_sum = Some(match loss_sum {
-                None => l,
-                Some(s) => (s + l)?,
-            });
-        }
-        let loss = (loss_sum.expect("batch ≥ 1") / b as f64)?;
+        let first = step * b as u64;
+        let (loss, mut terms) = task.batch_loss(first..first + b as u64)?;
+        terms.resize(n_terms, 0.0);
         let loss_v = loss.to_dtype(DType::F64)?.to_scalar::<f64>()?;
         if !loss_v.is_finite() {
             return Err(Error::Invalid(format!(
