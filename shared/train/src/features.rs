@@ -55,7 +55,8 @@ pub enum FeatureSource {
     /// The teacher on key frames, TFPNet chained between them.
     Chained {
         teacher: Teacher,
-        tfpnet: Tfpnet,
+        /// Boxed: the network is large beside the teacher-only variant.
+        tfpnet: Box<Tfpnet>,
         /// CRC-32 of TFPNet's weights and description.
         tfpnet_key: String,
         tau: u64,
@@ -114,7 +115,7 @@ impl FeatureSource {
         let tfpnet_key = crc_of(&[cfg.tfpnet.clone(), cfg.tfpnet.with_extension("json")])?;
         Ok(Some(Self::Chained {
             teacher,
-            tfpnet,
+            tfpnet: Box::new(tfpnet),
             tfpnet_key,
             tau: cfg.tau,
         }))

@@ -380,7 +380,13 @@ impl PolicyNet {
                 obs.iter()
                     .map(|o| {
                         let (cw, ch) = self.info.camera_size;
-                        Cameras::new(&[o.cameras.clone()], cw, ch, DType::F32, &Device::Cpu)
+                        Cameras::new(
+                            std::slice::from_ref(&o.cameras),
+                            cw,
+                            ch,
+                            DType::F32,
+                            &Device::Cpu,
+                        )
                     })
                     .collect::<std::result::Result<Vec<_>, _>>()?,
             ),

@@ -211,8 +211,7 @@ fn config_errors_name_the_problem() {
         &mut |_, _, _| {},
         &mut |_| {},
     )
-    .err()
-    .expect("a pick-place folder for a stack-blocks policy")
+    .expect_err("a pick-place folder for a stack-blocks policy")
     .to_string();
     assert!(
         e.contains("is a pick-place episode; this policy is of stack-blocks"),
