@@ -300,7 +300,7 @@ pub fn evaluate(
         policy: weights.to_owned(),
         variant: net.info.variant.name().into(),
         task: opts.task,
-        policy_step: net.info.step,
+        policy_step: net.info.provenance.step,
         tau,
         seed_start: opts.seed_start,
         aggregated: Aggregate {

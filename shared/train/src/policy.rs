@@ -272,13 +272,9 @@ pub struct PolicyInfo {
     pub features: features::FeatureConfig,
     /// Seeds of the training episodes (evaluation refuses them).
     pub train_seeds: Vec<u64>,
-    pub step: u64,
-    pub samples: u64,
-    pub train_seconds: f64,
-    pub seed: u64,
-    pub data_hash: String,
-    pub code_version: String,
-    pub config: String,
+    /// The run that made it.
+    #[serde(flatten)]
+    pub provenance: crate::run::Provenance,
 }
 
 /// A policy of any variant: encoder, head and normalisers.
@@ -661,13 +657,7 @@ impl run::Task for PolicyTask<'_> {
 
     fn describe(&self, weights: &Path, side: &Sidecar) -> Result<()> {
         let info = PolicyInfo {
-            step: side.step,
-            samples: side.samples,
-            train_seconds: side.train_seconds,
-            seed: side.seed,
-            data_hash: side.data_hash.clone(),
-            code_version: side.code_version.clone(),
-            config: side.config.clone(),
+            provenance: crate::run::Provenance::of(side),
             ..self.net.info.clone()
         };
         write_atomic(
@@ -738,13 +728,10 @@ pub fn train(
         proprio_normalizer: MinMaxNormalizer::fit(&proprio, PROPRIO_DIM)?,
         features: job.features.clone(),
         train_seeds: train_demos.iter().map(|d| d.seed).collect(),
-        step: 0,
-        samples: 0,
-        train_seconds: 0.0,
-        seed: job.seed,
-        data_hash: String::new(),
-        code_version: String::new(),
-        config: String::new(),
+        provenance: crate::run::Provenance {
+            seed: job.seed,
+            ..Default::default()
+        },
     };
     let (net, params) = run::seeded_params(job.seed, |vb| PolicyNet::new(info, vb))?;
     let train = Demos::new(train_demos);

@@ -181,6 +181,35 @@ pub fn read_description<T: serde::de::DeserializeOwned>(weights: &Path, what: &s
     })
 }
 
+/// What every exported weights description (`<weights>.json`) records about the run that made
+/// it, copied from the checkpoint's sidecar; flattened into each job's description, so the JSON
+/// keys are the same as before it was shared.
+#[derive(Debug, Clone, Default, serde::Serialize, serde::Deserialize)]
+pub struct Provenance {
+    pub step: u64,
+    pub samples: u64,
+    pub train_seconds: f64,
+    pub seed: u64,
+    pub data_hash: String,
+    pub code_version: String,
+    pub config: String,
+}
+
+impl Provenance {
+    /// The run's provenance at the checkpoint `side`.
+    pub fn of(side: &Sidecar) -> Self {
+        Self {
+            step: side.step,
+            samples: side.samples,
+            train_seconds: side.train_seconds,
+            seed: side.seed,
+            data_hash: side.data_hash.clone(),
+            code_version: side.code_version.clone(),
+            config: side.config.clone(),
+        }
+    }
+}
+
 /// The job-specific half of training.
 pub trait Task {
     /// The loss of training sample `draw` (update `step` uses draws `step·batch … +batch`), with its

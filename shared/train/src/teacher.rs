@@ -494,13 +494,9 @@ fn validation_loss(net: &Vggt, set: &GeoSet, job: &VggtJob) -> Result<(f64, Term
 pub struct WeightsInfo {
     pub job: String,
     pub dpt_taps: [usize; 4],
-    pub step: u64,
-    pub samples: u64,
-    pub train_seconds: f64,
-    pub seed: u64,
-    pub data_hash: String,
-    pub code_version: String,
-    pub config: String,
+    /// The run that made it.
+    #[serde(flatten)]
+    pub provenance: crate::run::Provenance,
 }
 
 fn info_path(weights: &Path) -> PathBuf {
@@ -511,13 +507,7 @@ fn write_weights_sidecar(weights: &Path, cfg: &VggtConfig, side: &Sidecar) -> Re
     let info = WeightsInfo {
         job: side.job.clone(),
         dpt_taps: cfg.dpt_taps,
-        step: side.step,
-        samples: side.samples,
-        train_seconds: side.train_seconds,
-        seed: side.seed,
-        data_hash: side.data_hash.clone(),
-        code_version: side.code_version.clone(),
-        config: side.config.clone(),
+        provenance: crate::run::Provenance::of(side),
     };
     write_atomic(
         &info_path(weights),

@@ -505,13 +505,7 @@ impl run::Task for DistillTask<'_> {
 
     fn describe(&self, weights: &Path, side: &Sidecar) -> Result<()> {
         let info = TfpnetInfo {
-            step: side.step,
-            samples: side.samples,
-            train_seconds: side.train_seconds,
-            seed: side.seed,
-            data_hash: side.data_hash.clone(),
-            code_version: side.code_version.clone(),
-            config: side.config.clone(),
+            provenance: crate::run::Provenance::of(side),
             ..self.info.clone()
         };
         write_atomic(
@@ -532,13 +526,9 @@ pub struct TfpnetInfo {
     /// The teacher it was distilled from, and that teacher's cache key.
     pub teacher: PathBuf,
     pub teacher_key: String,
-    pub step: u64,
-    pub samples: u64,
-    pub train_seconds: f64,
-    pub seed: u64,
-    pub data_hash: String,
-    pub code_version: String,
-    pub config: String,
+    /// The run that made it.
+    #[serde(flatten)]
+    pub provenance: crate::run::Provenance,
 }
 
 /// Loads `set`'s teacher features, reporting progress on stderr-free `on_episode`.
@@ -606,13 +596,10 @@ pub fn train(
         taps,
         teacher: job.teacher.weights.clone(),
         teacher_key: teacher.key.clone(),
-        step: 0,
-        samples: 0,
-        train_seconds: 0.0,
-        seed: job.seed,
-        data_hash: String::new(),
-        code_version: String::new(),
-        config: String::new(),
+        provenance: crate::run::Provenance {
+            seed: job.seed,
+            ..Default::default()
+        },
     };
     let mut task = DistillTask {
         job,

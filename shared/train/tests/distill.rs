@@ -150,6 +150,6 @@ checkpoint_every = 20
     let w = tmp.path().join("tfpnet.safetensors");
     r3dp_train::run::export(&out, &w, candle_core::DType::F16).unwrap();
     let (_, info) = tfpnet::load_weights(&w).unwrap();
-    assert_eq!(info.step, 40);
+    assert_eq!(info.provenance.step, 40);
     assert_eq!(info.teacher_key, Teacher::load(&teacher).unwrap().key);
 }
