@@ -98,6 +98,7 @@ pub fn encoder(p: &Pipeline) -> Result<ObsEncoder> {
         fuse_heads: 2,
         feature_dim: d,
         num_taps: taps.len(),
+        keypoints: 0,
     };
     Ok(ObsEncoder::new(&cfg, weights(p, ENCODER_SEED))?)
 }

@@ -14,8 +14,15 @@ pub struct TrainArgs {
     /// The job config (`configs/train/<job>.toml`; every key commented there).
     #[arg(long)]
     config: PathBuf,
-    /// Run directory: checkpoint/, teacher.safetensors (+ .json), metrics.csv, loss.svg, job.toml.
-    /// Default: runs/train/<job>.
+    #[command(flatten)]
+    run: RunFlags,
+}
+
+/// The run-directory flags every trainer takes.
+#[derive(clap::Args)]
+pub struct RunFlags {
+    /// Run directory: checkpoint/, the exported weights (+ .json), metrics.csv, loss.svg, job.toml.
+    /// Default: runs/train/<job> (policies: runs/train/policy-<variant>-<task>).
     #[arg(long)]
     out: Option<PathBuf>,
     /// Continue from the run directory's checkpoint (same config and episodes), bit for bit.
@@ -29,12 +36,19 @@ pub struct TrainArgs {
     no_progress: bool,
 }
 
-impl TrainArgs {
+impl RunFlags {
     /// `--out`, or `runs/train/<job>`.
     fn out_dir(&self, job: &str) -> PathBuf {
         self.out
             .clone()
             .unwrap_or_else(|| Path::new("runs/train").join(job))
+    }
+
+    fn options(&self) -> RunOptions {
+        RunOptions {
+            resume: self.resume,
+            stop_after: self.stop_after,
+        }
     }
 }
 
@@ -72,19 +86,12 @@ pub fn train_vggt(a: TrainArgs) -> Result<i32> {
         return Ok(2);
     };
     set_threads(job.threads);
-    let out = a.out_dir("vggt");
-    let bar = bar("vggt", job.optim.steps, a.no_progress);
-    let summary = teacher::train(&job, &out, &options(&a), &mut |p| tick(&bar, p))?;
+    let out = a.run.out_dir("vggt");
+    let bar = bar("vggt", job.optim.steps, a.run.no_progress);
+    let summary = teacher::train(&job, &out, &a.run.options(), &mut |p| tick(&bar, p))?;
     bar.finish();
     report("vggt", &summary);
     Ok(0)
-}
-
-fn options(a: &TrainArgs) -> RunOptions {
-    RunOptions {
-        resume: a.resume,
-        stop_after: a.stop_after,
-    }
 }
 
 #[derive(clap::Args)]
@@ -99,18 +106,8 @@ pub struct TrainPolicyArgs {
     /// `task` in it are overridden by the flags.
     #[arg(long, default_value = "configs/train/policy.toml")]
     config: PathBuf,
-    /// Run directory. Default: runs/train/policy-<variant>-<task>.
-    #[arg(long)]
-    out: Option<PathBuf>,
-    /// Continue from the run directory's checkpoint (same config and episodes), bit for bit.
-    #[arg(long)]
-    resume: bool,
-    /// Stop after this update (with a checkpoint), before the config's step count.
-    #[arg(long)]
-    stop_after: Option<u64>,
-    /// No progress bar (for logs and CI).
-    #[arg(long)]
-    no_progress: bool,
+    #[command(flatten)]
+    run: RunFlags,
 }
 
 /// `r3dp train policy`. Returns the exit code (2: bad config or flags).
@@ -129,21 +126,16 @@ pub fn train_policy(a: TrainPolicyArgs) -> Result<i32> {
     }
     set_threads(job.threads);
     let name = format!("policy-{}-{}", job.variant.name(), job.task.name());
-    let out = a
-        .out
-        .clone()
-        .unwrap_or_else(|| Path::new("runs/train").join(&name));
+    let out = a.run.out_dir(&name);
     let mut on_features = |done: usize, total: usize, computed: bool| {
-        if computed && !a.no_progress {
+        if computed && !a.run.no_progress {
             eprint!("\r3-D features: {done}/{total} episodes");
         }
     };
-    let bar = bar(&name, job.optim.steps, a.no_progress);
-    let opts = RunOptions {
-        resume: a.resume,
-        stop_after: a.stop_after,
-    };
-    let summary = policy::train(&job, &out, &opts, &mut on_features, &mut |p| tick(&bar, p))?;
+    let bar = bar(&name, job.optim.steps, a.run.no_progress);
+    let summary = policy::train(&job, &out, &a.run.options(), &mut on_features, &mut |p| {
+        tick(&bar, p)
+    })?;
     bar.finish();
     report(&name, &summary);
     Ok(0)
@@ -277,14 +269,14 @@ pub fn train_tfpnet(a: TrainArgs) -> Result<i32> {
         return Ok(2);
     };
     set_threads(job.threads);
-    let out = a.out_dir("tfpnet");
+    let out = a.run.out_dir("tfpnet");
     let mut on_cache = |done: usize, total: usize, computed: bool| {
-        if computed && !a.no_progress {
+        if computed && !a.run.no_progress {
             eprint!("\rteacher features: {done}/{total} episodes");
         }
     };
-    let bar = bar("tfpnet", job.optim.steps, a.no_progress);
-    let summary = tfpnet::train(&job, &out, &options(&a), &mut on_cache, &mut |p| {
+    let bar = bar("tfpnet", job.optim.steps, a.run.no_progress);
+    let summary = tfpnet::train(&job, &out, &a.run.options(), &mut on_cache, &mut |p| {
         tick(&bar, p)
     })?;
     bar.finish();

@@ -29,6 +29,7 @@ pub mod normalizer;
 pub mod policy;
 pub mod prope;
 pub mod resnet;
+pub mod spatial_softmax;
 pub mod tfpnet;
 pub mod vggt;
 

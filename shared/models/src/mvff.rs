@@ -107,6 +107,17 @@ impl Mvff {
         feat3d: &Tensor,
         geometry: Option<(&Prope, &Cameras)>,
     ) -> Result<Tensor> {
+        Ok(self.forward_tokens(tokens2d, feat3d, geometry)?.1)
+    }
+
+    /// As [`Mvff::forward`], also returning the fused tokens `(V, h'·w', dim)` before pooling (for
+    /// poolings that need positions, such as spatial-softmax keypoints).
+    pub fn forward_tokens(
+        &self,
+        tokens2d: &Tensor,
+        feat3d: &Tensor,
+        geometry: Option<(&Prope, &Cameras)>,
+    ) -> Result<(Tensor, Tensor)> {
         let (v, n, _) = tokens2d.dims3()?;
         let (taps, v3, p, fd) = feat3d.dims4()?;
         if v3 != v || taps != self.cfg.num_taps || fd != self.cfg.feature_dim {
@@ -156,7 +167,7 @@ impl Mvff {
         let x = (x + a)?;
         let x = (&x + self.mlp.forward(&self.norm_mlp.forward(&x)?)?)?;
         let pooled = self.out_norm.forward(&x.mean(D::Minus2)?)?; // (V, d)
-        Ok(pooled.reshape((1, v * d))?)
+        Ok((x, pooled.reshape((1, v * d))?))
     }
 }
 

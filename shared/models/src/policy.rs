@@ -9,6 +9,11 @@
 //! | `dp-vggt-mvff` | ResNet | VGGT every frame | MVFF with PRoPE | MVFF output |
 //! | `r3dp` | ResNet | TFPNet (VGGT on key frames) | MVFF with PRoPE | MVFF output |
 //!
+//! With `keypoints = K > 0`, every view's pooled features are followed by `2K` spatial-softmax
+//! keypoint coordinates of the same token grid (the ResNet map, or MVFF's fused tokens), as in
+//! Diffusion Policy's published (robomimic) image encoder; `K = 0` is the plain mean pooling of its
+//! image workspace. All variants take the same `K`, so they still differ only by their features.
+//!
 //! Where the 3-D tokens come from (VGGT on every frame, or TFPNet between key frames) is decided by the
 //! pipeline, not here: the encoder takes them as an input. The policy is the same for all variants:
 //! ConditionalUnet1D on `[embedding, proprio]`, sampled with DDIM from seeded noise, then mapped back
@@ -20,6 +25,7 @@ use crate::mvff::{self, Mvff};
 use crate::normalizer::MinMaxNormalizer;
 use crate::prope::{Cameras, Prope};
 use crate::resnet::{Normalization, ResNet18Gn};
+use crate::spatial_softmax::SpatialSoftmax;
 use crate::{Error, Result};
 use candle_core::Tensor;
 use candle_nn::VarBuilder;
@@ -120,6 +126,8 @@ pub struct EncoderConfig {
     pub feature_dim: usize,
     /// Taps in the 3-D feature.
     pub num_taps: usize,
+    /// Spatial-softmax keypoints per view beside the mean pooling (0: mean pooling only).
+    pub keypoints: usize,
 }
 
 /// 2-D (+ 3-D) features → the embedding that conditions the policy.
@@ -127,10 +135,11 @@ pub struct ObsEncoder {
     cfg: EncoderConfig,
     resnet: ResNet18Gn,
     fuser: Option<Mvff>,
+    keypoints: Option<SpatialSoftmax>,
 }
 
 impl ObsEncoder {
-    /// Builds the encoder (keys `resnet.*`, `mvff.*`).
+    /// Builds the encoder (keys `resnet.*`, `mvff.*`, `keypoints.*`).
     pub fn new(cfg: &EncoderConfig, vb: VarBuilder) -> Result<Self> {
         let resnet = ResNet18Gn::new(Normalization::ImageNet, cfg.resnet_width, vb.pp("resnet"))?;
         let fuser = if cfg.variant.uses_3d() {
@@ -146,19 +155,54 @@ impl ObsEncoder {
         } else {
             None
         };
+        let keypoints = if cfg.keypoints > 0 {
+            let channels = if fuser.is_some() {
+                cfg.fuse_dim
+            } else {
+                resnet.feature_dim()
+            };
+            Some(SpatialSoftmax::new(
+                channels,
+                cfg.keypoints,
+                vb.pp("keypoints"),
+            )?)
+        } else {
+            None
+        };
         Ok(Self {
             cfg: cfg.clone(),
             resnet,
             fuser,
+            keypoints,
         })
+    }
+
+    /// Per-view keypoint width (0 without keypoints).
+    fn keypoint_dim(&self) -> usize {
+        self.keypoints.as_ref().map_or(0, |k| k.output_dim())
+    }
+
+    /// The pooled ResNet features of `images` `(n, 3, H, W)`, then their keypoints: `(n, C + 2K)`.
+    fn pooled_2d(&self, images: &Tensor) -> Result<Tensor> {
+        let (_, _, h, w) = images.dims4()?;
+        let map = self.resnet.feature_map(images)?;
+        let mean = r3dp_nn::conv::global_avg_pool2d(&map)?;
+        match &self.keypoints {
+            None => Ok(mean),
+            Some(k) => {
+                let tokens = map.flatten_from(2)?.transpose(1, 2)?.contiguous()?;
+                let xy = k.forward(&tokens, ResNet18Gn::grid(h, w))?;
+                Ok(Tensor::cat(&[&mean, &xy], 1)?)
+            }
+        }
     }
 
     /// Length of the embedding.
     pub fn embedding_dim(&self) -> usize {
         match (self.cfg.variant, &self.fuser) {
-            (Variant::DpSingle, _) => self.resnet.feature_dim(),
-            (_, Some(f)) => f.embedding_dim(self.cfg.views),
-            _ => self.cfg.views * self.resnet.feature_dim(),
+            (Variant::DpSingle, _) => self.resnet.feature_dim() + self.keypoint_dim(),
+            (_, Some(f)) => f.embedding_dim(self.cfg.views) + self.cfg.views * self.keypoint_dim(),
+            _ => self.cfg.views * (self.resnet.feature_dim() + self.keypoint_dim()),
         }
     }
 
@@ -219,12 +263,11 @@ impl ObsEncoder {
             (_, Variant::DpSingle) => {
                 let (_, c, h, w) = images.dims4()?;
                 let first = images.reshape((b, v, c, h, w))?.narrow(1, 0, 1)?;
-                Ok(self.resnet.pooled(&first.reshape((b, c, h, w))?)?)
+                self.pooled_2d(&first.reshape((b, c, h, w))?)
             }
             (None, _) => Ok(self
-                .resnet
-                .pooled(images)?
-                .reshape((b, v * self.resnet.feature_dim()))?),
+                .pooled_2d(images)?
+                .reshape((b, v * (self.resnet.feature_dim() + self.keypoint_dim())))?),
             (Some(f), _) => {
                 let Some(feat3d) = feat3d.filter(|f| f.len() == b) else {
                     return Err(Error::Config {
@@ -234,6 +277,8 @@ impl ObsEncoder {
                         expected: format!("3-D tokens for each of the {b} observations"),
                     });
                 };
+                let (_, _, h, w) = images.dims4()?;
+                let grid = ResNet18Gn::grid(h, w);
                 let tokens = self.resnet.tokens(images)?;
                 let rows = (0..b)
                     .map(|i| {
@@ -249,7 +294,16 @@ impl ObsEncoder {
                             }
                             None => None,
                         };
-                        f.forward(&tokens.narrow(0, i * v, v)?, feat3d[i], geo)
+                        let (fused, pooled) =
+                            f.forward_tokens(&tokens.narrow(0, i * v, v)?, feat3d[i], geo)?;
+                        match &self.keypoints {
+                            None => Ok(pooled),
+                            Some(k) => {
+                                let xy = k.forward(&fused, grid)?;
+                                let per_view = Tensor::cat(&[&pooled.reshape((v, ()))?, &xy], 1)?;
+                                Ok(per_view.reshape((1, ()))?)
+                            }
+                        }
                     })
                     .collect::<Result<Vec<_>>>()?;
                 Ok(Tensor::cat(&rows, 0)?)
@@ -347,7 +401,7 @@ mod tests {
     use super::*;
     use candle_core::{DType, Device};
 
-    fn enc(variant: Variant) -> ObsEncoder {
+    fn enc(variant: Variant, keypoints: usize) -> ObsEncoder {
         let cfg = EncoderConfig {
             variant,
             views: 2,
@@ -356,6 +410,7 @@ mod tests {
             fuse_heads: 2,
             feature_dim: 8,
             num_taps: 2,
+            keypoints,
         };
         ObsEncoder::new(
             &cfg,
@@ -378,21 +433,27 @@ mod tests {
             ],
         };
         let cams = Cameras::new(&[vec![cam, cam]], 64, 64, DType::F32, &Device::Cpu).unwrap();
-        for (v, dim) in [
-            (Variant::DpSingle, 128),
-            (Variant::DpMulti, 256),
-            (Variant::DpVggt, 32),
-            (Variant::DpVggtMvff, 32),
-            (Variant::R3dp, 32),
+        // With 3 keypoints, each view gains 6 coordinates.
+        for (v, kp, dim) in [
+            (Variant::DpSingle, 0, 128),
+            (Variant::DpMulti, 0, 256),
+            (Variant::DpVggt, 0, 32),
+            (Variant::DpVggtMvff, 0, 32),
+            (Variant::R3dp, 0, 32),
+            (Variant::DpSingle, 3, 134),
+            (Variant::DpMulti, 3, 268),
+            (Variant::DpVggt, 3, 44),
+            (Variant::DpVggtMvff, 3, 44),
+            (Variant::R3dp, 3, 44),
         ] {
-            let e = enc(v);
+            let e = enc(v, kp);
             assert_eq!(e.embedding_dim(), dim, "{v:?}");
             let prope = e.prope_for(64, 64).unwrap();
             let geo = prope.as_ref().map(|p| (p, &cams));
             let out = e.encode(&images, Some(&feat), geo).unwrap();
             assert_eq!(out.dims(), &[1, dim], "{v:?}");
         }
-        assert!(enc(Variant::R3dp).encode(&images, None, None).is_err());
+        assert!(enc(Variant::R3dp, 0).encode(&images, None, None).is_err());
     }
 
     #[test]
@@ -429,8 +490,8 @@ mod tests {
             .iter()
             .map(|&t| Cameras::new(&[vec![cam(0.0), cam(t)]], 64, 64, DType::F32, dev).unwrap())
             .collect();
-        for v in Variant::ALL {
-            let e = enc(v);
+        for (v, kp) in Variant::ALL.iter().flat_map(|&v| [(v, 0), (v, 4)]) {
+            let e = enc(v, kp);
             let prope = e.prope_for(64, 64).unwrap();
             let f: Vec<&Tensor> = feats.iter().collect();
             let c: Vec<&Cameras> = cams.iter().collect();
@@ -453,7 +514,7 @@ mod tests {
                     .unwrap()
                     .to_scalar::<f32>()
                     .unwrap();
-                assert!(diff < 1e-5, "{v:?} row {b}: {diff}");
+                assert!(diff < 1e-5, "{v:?} ({kp} keypoints) row {b}: {diff}");
             }
         }
     }

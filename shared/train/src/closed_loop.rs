@@ -44,6 +44,9 @@ pub struct EpisodeResult {
     pub inferences: u64,
     /// Observations that ran the teacher (every one for `dp-vggt*`, one in τ for `r3dp`).
     pub key_frames: u64,
+    /// The control step after which a gripper first held a block (`None`: it never grasped one),
+    /// which separates failures to grasp from failures to place.
+    pub first_grasp_step: Option<u32>,
 }
 
 /// The aggregate, LeRobot's `aggregated` (plus the interval).
@@ -58,6 +61,8 @@ pub struct Aggregate {
     pub avg_max_reward: f64,
     /// Mean steps of the successful episodes.
     pub avg_success_steps: Option<f64>,
+    /// Episodes in which some block was grasped, in percent.
+    pub pc_grasped: f64,
     pub eval_s: f64,
     pub eval_ep_s: f64,
 }
@@ -163,6 +168,7 @@ fn episode(
     let mut online = source.map(|s| s.online(tau));
     let scale = net.info.model.image_scale;
     let mut inferences = 0u64;
+    let mut first_grasp_step = None;
     let success = 'run: loop {
         if env.success() {
             break true;
@@ -195,6 +201,9 @@ fn episode(
             .enumerate()
         {
             env.step(a)?;
+            if first_grasp_step.is_none() && env.world.grasp_history.iter().any(|h| !h.is_empty()) {
+                first_grasp_step = Some(env.steps);
+            }
             if env.success() {
                 break 'run true;
             }
@@ -222,6 +231,7 @@ fn episode(
         max_reward: r,
         inferences,
         key_frames: online.as_ref().map_or(0, |o| o.key_frames()),
+        first_grasp_step,
     })
 }
 
@@ -295,6 +305,10 @@ pub fn evaluate(
         .filter(|r| r.success)
         .map(|r| f64::from(r.steps))
         .collect();
+    let grasped = per_episode
+        .iter()
+        .filter(|r| r.first_grasp_step.is_some())
+        .count();
     let eval_s = t0.elapsed().as_secs_f64();
     Ok(EvalInfo {
         policy: weights.to_owned(),
@@ -312,6 +326,7 @@ pub fn evaluate(
             avg_max_reward: k as f64 / n as f64,
             avg_success_steps: (!succ.is_empty())
                 .then(|| succ.iter().sum::<f64>() / succ.len() as f64),
+            pc_grasped: 100.0 * grasped as f64 / n as f64,
             eval_s,
             eval_ep_s: eval_s / n as f64,
         },
@@ -325,9 +340,9 @@ pub fn markdown(e: &EvalInfo) -> String {
     let a = &e.aggregated;
     let tau = e.tau.map_or("—".into(), |t| t.to_string());
     format!(
-        "| policy | variant | task | τ | episodes (seeds) | success | 95 % CI | mean steps to success |\n\
-         |---|---|---|---|---|---|---|---|\n\
-         | {} (step {}) | {} | {} | {tau} | {} ({}–{}) | **{:.0} %** ({}/{}) | {:.1}–{:.1} % | {} |\n",
+        "| policy | variant | task | τ | episodes (seeds) | success | 95 % CI | mean steps to success | grasped |\n\
+         |---|---|---|---|---|---|---|---|---|\n\
+         | {} (step {}) | {} | {} | {tau} | {} ({}–{}) | **{:.0} %** ({}/{}) | {:.1}–{:.1} % | {} | {:.0} % |\n",
         e.policy.display(),
         e.policy_step,
         e.variant,
@@ -342,6 +357,7 @@ pub fn markdown(e: &EvalInfo) -> String {
         a.pc_success_ci95.1,
         a.avg_success_steps
             .map_or("—".into(), |s| format!("{s:.1}")),
+        a.pc_grasped,
     )
 }
 

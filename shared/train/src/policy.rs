@@ -88,6 +88,10 @@ pub struct ModelConfig {
     pub diffusion_step_embed_dim: usize,
     pub kernel_size: usize,
     pub n_groups: usize,
+    /// Spatial-softmax keypoints per view beside the mean-pooled features (0: mean pooling only,
+    /// which is also what weights written before this key existed used).
+    #[serde(default)]
+    pub keypoints: usize,
 }
 
 impl Default for PolicyJob {
@@ -147,6 +151,7 @@ impl Default for ModelConfig {
             diffusion_step_embed_dim: 64,
             kernel_size: 5,
             n_groups: 8,
+            keypoints: 0,
         }
     }
 }
@@ -298,6 +303,7 @@ impl PolicyNet {
             fuse_heads: m.fuse_heads,
             feature_dim: info.feature_dim.max(1),
             num_taps: info.num_taps.max(1),
+            keypoints: m.keypoints,
         };
         let encoder = ObsEncoder::new(&cfg, vb.pp("obs_encoder"))?;
         let unet = conditional_unet1d::Config {
