@@ -18,7 +18,8 @@ pub struct TrainArgs {
     run: RunFlags,
 }
 
-/// The run-directory flags every trainer takes.
+// The run-directory flags every trainer takes (a `//` comment: clap would make a doc comment the
+// `about` of any subcommand that has none of its own).
 #[derive(clap::Args)]
 pub struct RunFlags {
     /// Run directory: checkpoint/, the exported weights (+ .json), metrics.csv, loss.svg, job.toml.

@@ -2,7 +2,8 @@
 //! cross-attention from 2-D tokens (ResNet) to 3-D tokens (R3DF/S3DF), then attention across all views'
 //! tokens with PRoPE from each camera's `K` and `T_cw` (`geom = true`), or plain dot-product attention
 //! (`geom = false`, the paper's geometry-agnostic ablation, DP+VGGT). Output: the mean-pooled tokens of
-//! each view, concatenated view-major — the embedding that, with proprio, conditions the policy.
+//! each view, concatenated view-major — the embedding that, with proprio (and, when the encoder uses
+//! them, the fused tokens' keypoints: [`Mvff::forward_tokens`]), conditions the policy.
 //!
 //! Token positions: the fused tokens live on the ResNet grid (stride 32, `h' × w'`, row-major), so
 //! PRoPE's RoPE half uses those integer grid indices and the image size `K` refers to. The 3-D tokens

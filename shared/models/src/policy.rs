@@ -10,9 +10,9 @@
 //! | `r3dp` | ResNet | TFPNet (VGGT on key frames) | MVFF with PRoPE | MVFF output |
 //!
 //! With `keypoints = K > 0`, every view's pooled features are followed by `2K` spatial-softmax
-//! keypoint coordinates of the same token grid (the ResNet map, or MVFF's fused tokens), as in
-//! Diffusion Policy's published (robomimic) image encoder; `K = 0` is the plain mean pooling of its
-//! image workspace. All variants take the same `K`, so they still differ only by their features.
+//! keypoint coordinates of the same token grid (the ResNet map, or MVFF's fused tokens): robomimic's
+//! `SpatialSoftmax`, the pooling of Diffusion Policy's hybrid image encoder, here concatenated to the
+//! mean pooling; `K = 0` is the plain mean pooling of its image workspace. All variants take the same `K`, so they still differ only by their features.
 //!
 //! Where the 3-D tokens come from (VGGT on every frame, or TFPNet between key frames) is decided by the
 //! pipeline, not here: the encoder takes them as an input. The policy is the same for all variants:
@@ -184,14 +184,14 @@ impl ObsEncoder {
 
     /// The pooled ResNet features of `images` `(n, 3, H, W)`, then their keypoints: `(n, C + 2K)`.
     fn pooled_2d(&self, images: &Tensor) -> Result<Tensor> {
-        let (_, _, h, w) = images.dims4()?;
         let map = self.resnet.feature_map(images)?;
+        let (_, _, h, w) = map.dims4()?;
         let mean = r3dp_nn::conv::global_avg_pool2d(&map)?;
         match &self.keypoints {
             None => Ok(mean),
             Some(k) => {
                 let tokens = map.flatten_from(2)?.transpose(1, 2)?.contiguous()?;
-                let xy = k.forward(&tokens, ResNet18Gn::grid(h, w))?;
+                let xy = k.forward(&tokens, (h, w))?;
                 Ok(Tensor::cat(&[&mean, &xy], 1)?)
             }
         }

@@ -201,7 +201,8 @@ impl ResNet18Gn {
         Ok(f.flatten_from(2)?.transpose(1, 2)?.contiguous()?)
     }
 
-    /// Globally pooled features `(b, 512)` (DP's encoder output, for the DP-single / DP-multi variants).
+    /// Globally pooled features `(b, 512)` (DP's image-workspace encoder output; the policy encoder
+    /// pools its own map so that it can add keypoints).
     pub fn pooled(&self, images: &Tensor) -> Result<Tensor> {
         Ok(r3dp_nn::conv::global_avg_pool2d(
             &self.feature_map(images)?,

@@ -1,13 +1,15 @@
 //! Spatial softmax keypoints (Levine et al., 2016; robomimic's `SpatialSoftmax`, the pooling of
-//! Diffusion Policy's published image encoder in `train_diffusion_unet_hybrid_workspace`): a 1×1
+//! Diffusion Policy's hybrid image encoder, `train_diffusion_unet_hybrid_workspace`): a 1×1
 //! convolution maps each token of a feature grid to `K` logits, a softmax over the grid turns each
 //! into an attention map, and the map's expected image coordinates in `[−1, 1]²` are the keypoint.
 //!
 //! Why it is here: global mean pooling keeps *what* is in the image but discards *where*, and our
 //! tasks fail on where (a grasp misses by more than the gripper's 1.4 cm capture box). The keypoints
-//! are concatenated to the mean-pooled features by the observation encoder; robomimic's optional
-//! learnable temperature and training-time keypoint noise are not used (its defaults: temperature 1,
-//! no noise), and its trailing `Linear` is left to the policy's own conditioning layers.
+//! are concatenated to the mean-pooled features by the observation encoder (Diffusion Policy's
+//! hybrid encoder uses them *instead of* mean pooling, with one network per camera); robomimic's
+//! optional learnable temperature and training-time keypoint noise are not used (its defaults:
+//! temperature 1, no noise), and its trailing `Linear(2K → 64)` is left to the policy's own
+//! conditioning layers.
 //!
 //! Keys: `nets.weight` `(K, C, 1, 1)` and `nets.bias` `(K)`, robomimic's 1×1 convolution.
 
@@ -54,7 +56,7 @@ impl SpatialSoftmax {
 
     /// `tokens` `(B, h·w, C)`, row-major on an `h × w` grid → `(B, 2K)`, keypoint-major `x, y`.
     /// Coordinates follow robomimic: `x` spans `[−1, 1]` over the columns, `y` over the rows
-    /// (a single column or row sits at −1, as `torch.linspace(−1, 1, 1)` does).
+    /// (a single column or row sits at −1, as `numpy.linspace(−1, 1, 1)` does).
     pub fn forward(&self, tokens: &Tensor, grid: (usize, usize)) -> Result<Tensor> {
         let (b, n, c) = tokens.dims3()?;
         let (h, w) = grid;
@@ -144,6 +146,39 @@ mod tests {
         assert!(xy.iter().all(|c| c.abs() < 1e-9), "{xy:?}");
         // A grid that does not match the tokens is an error.
         assert!(ss.forward(&t, (4, 4)).is_err());
+    }
+
+    /// Two keypoints, two batch rows, each with its own peak: the output is keypoint-major
+    /// `x0, y0, x1, y1` per row, rows in batch order.
+    #[test]
+    fn the_layout_is_keypoint_major_per_batch_row() {
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let ss = SpatialSoftmax::new(2, 2, r3dp_nn::seeded_vars(0, &vm, DType::F64, &dev)).unwrap();
+        // Keypoint k reads channel k alone.
+        let ss = SpatialSoftmax {
+            weight: Tensor::from_vec(vec![1.0f64, 0.0, 0.0, 1.0], (2, 2, 1, 1), &dev).unwrap(),
+            bias: Tensor::zeros(2, DType::F64, &dev).unwrap(),
+            ..ss
+        };
+        // 2 × 3 grid. Row 0: channel 0 peaks at (r0, c2), channel 1 at (r1, c0);
+        // row 1: channel 0 at (r1, c1), channel 1 at (r0, c0).
+        let mut v = vec![-50.0f64; 2 * 6 * 2];
+        for (b, tok, ch) in [(0, 2, 0), (0, 3, 1), (1, 4, 0), (1, 0, 1)] {
+            v[(b * 6 + tok) * 2 + ch] = 50.0;
+        }
+        let t = Tensor::from_vec(v, (2, 6, 2), &dev).unwrap();
+        let got: Vec<f64> = ss
+            .forward(&t, (2, 3))
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let want = [1.0, -1.0, -1.0, 1.0, 0.0, 1.0, -1.0, -1.0];
+        for (g, w) in got.iter().zip(want) {
+            assert!((g - w).abs() < 1e-9, "{got:?} vs {want:?}");
+        }
     }
 
     #[test]

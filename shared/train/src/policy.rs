@@ -88,9 +88,11 @@ pub struct ModelConfig {
     pub diffusion_step_embed_dim: usize,
     pub kernel_size: usize,
     pub n_groups: usize,
-    /// Spatial-softmax keypoints per view beside the mean-pooled features (0: mean pooling only,
-    /// which is also what weights written before this key existed used).
-    #[serde(default)]
+    /// Spatial-softmax keypoints per view beside the mean-pooled features (0: mean pooling only).
+    /// A missing key reads as 0 whatever [`ModelConfig::default`] says — weights written before
+    /// the key existed used mean pooling only — and 0 is not written, so their config text (which
+    /// `--resume` compares) and `.json` stay as they were.
+    #[serde(default, skip_serializing_if = "is_zero")]
     pub keypoints: usize,
 }
 
@@ -138,6 +140,10 @@ impl Default for DataConfig {
             validation_seed_modulo: 0,
         }
     }
+}
+
+fn is_zero(n: &usize) -> bool {
+    *n == 0
 }
 
 impl Default for ModelConfig {
