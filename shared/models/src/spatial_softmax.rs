@@ -108,41 +108,43 @@ mod tests {
         r3dp_nn::gradcheck::randn_var_f64(seed, shape)
     }
 
-    /// One hot token per keypoint: its coordinate is that token's grid position.
-    #[test]
-    fn a_peaked_map_gives_its_grid_position() {
+    /// A layer with the given 1×1 weights `(K, C)` row-major and zero bias.
+    fn fixed(weights: Vec<f64>, keypoints: usize, channels: usize) -> SpatialSoftmax {
         let dev = Device::Cpu;
-        let vm = VarMap::new();
-        let ss = SpatialSoftmax::new(1, 1, r3dp_nn::seeded_vars(0, &vm, DType::F64, &dev)).unwrap();
-        let ss = SpatialSoftmax {
-            weight: Tensor::ones((1, 1, 1, 1), DType::F64, &dev).unwrap(),
-            bias: Tensor::zeros(1, DType::F64, &dev).unwrap(),
-            ..ss
-        };
-        // A 3 × 5 grid, peak at row 2, column 1: x = −1 + 2·1/4 = −0.5, y = 1.
-        let mut v = vec![-50.0f64; 15];
-        v[2 * 5 + 1] = 50.0;
-        let t = Tensor::from_vec(v, (1, 15, 1), &dev).unwrap();
-        let xy: Vec<f64> = ss
-            .forward(&t, (3, 5))
+        SpatialSoftmax {
+            weight: Tensor::from_vec(weights, (keypoints, channels, 1, 1), &dev).unwrap(),
+            bias: Tensor::zeros(keypoints, DType::F64, &dev).unwrap(),
+            keypoints,
+        }
+    }
+
+    /// `forward` flattened to a vector.
+    fn coords(ss: &SpatialSoftmax, t: &Tensor, grid: (usize, usize)) -> Vec<f64> {
+        ss.forward(t, grid)
             .unwrap()
             .flatten_all()
             .unwrap()
             .to_vec1()
-            .unwrap();
+            .unwrap()
+    }
+
+    /// One hot token per keypoint: its coordinate is that token's grid position.
+    #[test]
+    fn a_peaked_map_gives_its_grid_position() {
+        let dev = Device::Cpu;
+        let ss = fixed(vec![1.0], 1, 1);
+        // A 3 × 5 grid, peak at row 2, column 1: x = −1 + 2·1/4 = −0.5, y = 1.
+        let mut v = vec![-50.0f64; 15];
+        v[2 * 5 + 1] = 50.0;
+        let t = Tensor::from_vec(v, (1, 15, 1), &dev).unwrap();
+        let xy = coords(&ss, &t, (3, 5));
         assert!(
             (xy[0] + 0.5).abs() < 1e-9 && (xy[1] - 1.0).abs() < 1e-9,
             "{xy:?}"
         );
         // Uniform logits: the grid's centre.
         let t = Tensor::zeros((1, 15, 1), DType::F64, &dev).unwrap();
-        let xy: Vec<f64> = ss
-            .forward(&t, (3, 5))
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1()
-            .unwrap();
+        let xy = coords(&ss, &t, (3, 5));
         assert!(xy.iter().all(|c| c.abs() < 1e-9), "{xy:?}");
         // A grid that does not match the tokens is an error.
         assert!(ss.forward(&t, (4, 4)).is_err());
@@ -152,29 +154,16 @@ mod tests {
     /// `x0, y0, x1, y1` per row, rows in batch order.
     #[test]
     fn the_layout_is_keypoint_major_per_batch_row() {
-        let dev = Device::Cpu;
-        let vm = VarMap::new();
-        let ss = SpatialSoftmax::new(2, 2, r3dp_nn::seeded_vars(0, &vm, DType::F64, &dev)).unwrap();
         // Keypoint k reads channel k alone.
-        let ss = SpatialSoftmax {
-            weight: Tensor::from_vec(vec![1.0f64, 0.0, 0.0, 1.0], (2, 2, 1, 1), &dev).unwrap(),
-            bias: Tensor::zeros(2, DType::F64, &dev).unwrap(),
-            ..ss
-        };
+        let ss = fixed(vec![1.0, 0.0, 0.0, 1.0], 2, 2);
         // 2 × 3 grid. Row 0: channel 0 peaks at (r0, c2), channel 1 at (r1, c0);
         // row 1: channel 0 at (r1, c1), channel 1 at (r0, c0).
         let mut v = vec![-50.0f64; 2 * 6 * 2];
         for (b, tok, ch) in [(0, 2, 0), (0, 3, 1), (1, 4, 0), (1, 0, 1)] {
             v[(b * 6 + tok) * 2 + ch] = 50.0;
         }
-        let t = Tensor::from_vec(v, (2, 6, 2), &dev).unwrap();
-        let got: Vec<f64> = ss
-            .forward(&t, (2, 3))
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1()
-            .unwrap();
+        let t = Tensor::from_vec(v, (2, 6, 2), &Device::Cpu).unwrap();
+        let got = coords(&ss, &t, (2, 3));
         let want = [1.0, -1.0, -1.0, 1.0, 0.0, 1.0, -1.0, -1.0];
         for (g, w) in got.iter().zip(want) {
             assert!((g - w).abs() < 1e-9, "{got:?} vs {want:?}");
