@@ -63,8 +63,10 @@ pub struct FrameHeader {
     pub pixel_format: u32,
     /// Number of `f32` proprioception values after the pixels.
     pub proprio_len: u32,
-    /// Zero; keeps the geometry 8-aligned.
-    pub reserved: u32,
+    /// Frames since the current episode began (0: its first frame). The key-frame schedule counts
+    /// this, not `frame_id`, so key frames restart at every episode reset and an episode never
+    /// starts without one. Sources without episodes set it to the frame id (one long episode).
+    pub episode_frame: u32,
     /// Per-view intrinsics `K`, row-major 3×3.
     pub intrinsics: [[f64; 9]; MAX_VIEWS],
     /// Per-view world-to-camera extrinsics `T_cw`, row-major 4×4.
@@ -165,7 +167,7 @@ mod tests {
         assert_eq!(offset_of!(FrameHeader, width), 56);
         assert_eq!(offset_of!(FrameHeader, pixel_format), 60);
         assert_eq!(offset_of!(FrameHeader, proprio_len), 64);
-        assert_eq!(offset_of!(FrameHeader, reserved), 68);
+        assert_eq!(offset_of!(FrameHeader, episode_frame), 68);
         assert_eq!(offset_of!(FrameHeader, intrinsics), 72);
         assert_eq!(offset_of!(FrameHeader, extrinsics), 360);
     }

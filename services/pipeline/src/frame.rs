@@ -32,9 +32,15 @@ pub fn check(p: &Pipeline, h: &FrameHeader) -> Result<()> {
     Ok(())
 }
 
-/// The frame's images as `(V, 3, H, W)` f32 in [0, 1]. One copy (u8 → f32 into candle's storage) is
-/// unavoidable: candle owns its tensors.
-pub fn images(h: &FrameHeader, payload: &[u8]) -> Result<Tensor> {
+/// Whether `h` is a key frame: every τ-th frame of its episode (`episode_frame ≡ 0 mod τ`), so each
+/// episode's first frame is one. In chunk execution a frame is one policy observation, so τ counts
+/// inferences, as the paper's τ table does.
+pub fn is_key(p: &Pipeline, h: &FrameHeader) -> bool {
+    u64::from(h.episode_frame).is_multiple_of(p.key_period())
+}
+
+/// The frame's pixels as planar RGB8 `[V, 3, H, W]` (what the trained 2-D branch downsamples).
+pub fn rgb_planar(h: &FrameHeader, payload: &[u8]) -> Result<Vec<u8>> {
     let (v, hh, ww) = (h.num_views as usize, h.height as usize, h.width as usize);
     ensure!(
         payload.len() >= h.pixel_bytes(),
@@ -44,15 +50,14 @@ pub fn images(h: &FrameHeader, payload: &[u8]) -> Result<Tensor> {
         h.pixel_bytes()
     );
     let px = &payload[..h.pixel_bytes()];
-    let planar: Vec<f32> = match PixelFormat::from_u32(h.pixel_format) {
-        Some(PixelFormat::Rgb8Planar) => px.iter().map(|&b| f32::from(b) / 255.0).collect(),
+    Ok(match PixelFormat::from_u32(h.pixel_format) {
+        Some(PixelFormat::Rgb8Planar) => px.to_vec(),
         Some(PixelFormat::Rgb8) => {
-            let mut out = vec![0f32; px.len()];
+            let mut out = vec![0u8; px.len()];
             for view in 0..v {
                 for c in 0..3 {
                     for i in 0..hh * ww {
-                        out[(view * 3 + c) * hh * ww + i] =
-                            f32::from(px[(view * hh * ww + i) * 3 + c]) / 255.0;
+                        out[(view * 3 + c) * hh * ww + i] = px[(view * hh * ww + i) * 3 + c];
                     }
                 }
             }
@@ -63,7 +68,17 @@ pub fn images(h: &FrameHeader, payload: &[u8]) -> Result<Tensor> {
             h.frame_id,
             h.pixel_format
         ),
-    };
+    })
+}
+
+/// The frame's images as `(V, 3, H, W)` f32 in [0, 1]. One copy (u8 → f32 into candle's storage) is
+/// unavoidable: candle owns its tensors.
+pub fn images(h: &FrameHeader, payload: &[u8]) -> Result<Tensor> {
+    let (v, hh, ww) = (h.num_views as usize, h.height as usize, h.width as usize);
+    let planar: Vec<f32> = rgb_planar(h, payload)?
+        .into_iter()
+        .map(|b| f32::from(b) / 255.0)
+        .collect();
     Ok(Tensor::from_vec(planar, (v, 3, hh, ww), &Device::Cpu)?)
 }
 

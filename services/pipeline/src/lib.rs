@@ -3,7 +3,7 @@
 //! --node ID`), which the supervisor starts.
 //!
 //! Every service: loads the resolved config it was started with ([`ServiceArgs`]), builds its
-//! models ([`models`]: CPU presets, seeded weights — checkpoints come later), opens its ports, prints
+//! models ([`models`]: CPU presets with a trained [`bundle`]'s weights, or seeded ones), opens its ports, prints
 //! `ready` on stdout, runs until its input ends or SIGINT/SIGTERM, records per-stage HDR latencies and
 //! heartbeats ([`monitor`]) and writes the histograms to `<out>/<node>/<stage>.json` on exit.
 //!
@@ -13,6 +13,7 @@
 //! time (deterministic on any machine); **naive** — VGGT on every frame and no TFPNet (the DP+VGGT
 //! baseline); **inline** — VGGT inside the fast encoder on the key frames (the paper's measurement).
 
+pub mod bundle;
 pub mod camera;
 pub mod fast_encoder;
 pub mod frame;

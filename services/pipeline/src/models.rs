@@ -1,7 +1,9 @@
-//! The models each service builds: the CPU presets with seeded weights. Each model draws from its own
+//! The models each service builds: the CPU presets, with a bundle's trained weights
+//! ([`crate::bundle`]) or seeded ones. Each model draws from its own
 //! stream, `pipeline.seed ^ <model's seed>`, so changing one model's size leaves the others' weights
 //! alone.
 
+use crate::bundle::Bundle;
 use anyhow::Result;
 use candle_core::{DType, Device, Tensor};
 use r3dp_models::policy::{EncoderConfig, HORIZON, ObsEncoder, Policy, Variant};
@@ -41,10 +43,11 @@ fn weights(p: &Pipeline, model_seed: u64) -> candle_nn::VarBuilder<'static> {
     r3dp_nn::seeded_var_builder(p.seed ^ model_seed, DType::F32, &Device::Cpu)
 }
 
-/// VGGT: the trained weights `[pipeline.models] vggt` names (the `cpu-small` architecture; its
-/// point head, which the services do not use, is skipped), or seeded weights.
-pub fn vggt(p: &Pipeline) -> Result<vggt::Vggt> {
-    match &p.models.vggt {
+/// VGGT: the bundle's teacher or the trained weights `[pipeline.models] vggt` names (the
+/// `cpu-small` architecture; its point head, which the services do not use, is skipped), or seeded
+/// weights.
+pub fn vggt(p: &Pipeline, bundle: Option<&Bundle>) -> Result<vggt::Vggt> {
+    match bundle.map(|b| &b.teacher).or(p.models.vggt.as_ref()) {
         Some(path) => {
             let (m, skipped) = vggt::Vggt::load(path, &vggt_config())?;
             tracing::info!(skipped, "VGGT weights from {}", path.display());
@@ -54,12 +57,15 @@ pub fn vggt(p: &Pipeline) -> Result<vggt::Vggt> {
     }
 }
 
-/// TFPNet: the trained weights `[pipeline.models] tfpnet` names (the `cpu-small` architecture for
-/// the CPU VGGT's features), or seeded weights.
-pub fn tfpnet(p: &Pipeline) -> Result<tfpnet::Tfpnet> {
+/// TFPNet: the bundle's or the trained weights `[pipeline.models] tfpnet` names (the `cpu-small`
+/// architecture for the CPU VGGT's features), or seeded weights.
+pub fn tfpnet(p: &Pipeline, bundle: Option<&Bundle>) -> Result<tfpnet::Tfpnet> {
     let (d, taps) = feature_shape();
     let cfg = tfpnet::Config::cpu_small(d, taps);
-    match &p.models.tfpnet {
+    match bundle
+        .and_then(|b| b.tfpnet.as_ref())
+        .or(p.models.tfpnet.as_ref())
+    {
         Some(path) => {
             let m = tfpnet::Tfpnet::load(path, &cfg)?;
             tracing::info!("TFPNet weights from {}", path.display());
@@ -172,9 +178,9 @@ mod tests {
         .unwrap()
         .affine(0.2, 0.5)
         .unwrap();
-        let seeded = vggt(&p).unwrap().forward(&x, &[]).unwrap().depth;
+        let seeded = vggt(&p, None).unwrap().forward(&x, &[]).unwrap().depth;
         p.models.vggt = Some(path.clone());
-        let loaded = vggt(&p).unwrap().forward(&x, &[]).unwrap().depth;
+        let loaded = vggt(&p, None).unwrap().forward(&x, &[]).unwrap().depth;
         let want = trained.forward(&x, &[]).unwrap().depth;
         let diff = |a: &Tensor, b: &Tensor| {
             (a - b)
@@ -201,7 +207,7 @@ mod tests {
         let bad = dir.path().join("other.safetensors");
         vm2.save(&bad).unwrap();
         p.models.vggt = Some(bad);
-        let e = format!("{:#}", vggt(&p).err().unwrap());
+        let e = format!("{:#}", vggt(&p, None).err().unwrap());
         assert!(
             e.contains("depth_head.scratch") && e.contains("other.safetensors"),
             "{e}"

@@ -25,7 +25,7 @@ pub struct Monitor {
     pub produced: u64,
     /// Inputs rejected as malformed or not fitting the models.
     pub rejected: u64,
-    /// Outputs finished later than one control period after capture.
+    /// Outputs finished later than one frame period after capture (the next frame's capture).
     pub deadline_misses: u64,
     /// Inputs lost before this stage read them (queue overflow), from the subscriber's sequence gaps.
     pub dropped: u64,
@@ -52,7 +52,7 @@ impl Monitor {
             rejected: 0,
             deadline_misses: 0,
             dropped: 0,
-            period_ns: p.period().as_nanos() as u64,
+            period_ns: p.frame_period().as_nanos() as u64,
             crash_after: s.fault_crash_after,
             hang_after: s.fault_hang_after,
             out: s.out.clone(),
@@ -128,7 +128,7 @@ impl Monitor {
     }
 
     /// Records compute time since `t0_ns` and end-to-end since `capture_ns`, counts a deadline miss
-    /// when end-to-end exceeds the control period; returns now.
+    /// when end-to-end exceeds the frame period; returns now.
     pub fn done(&mut self, t0_ns: u64, capture_ns: u64) -> u64 {
         let now = clock::monotonic_ns();
         let e2e = now.saturating_sub(capture_ns);

@@ -1,5 +1,6 @@
 //! How a service is started: the resolved config file and its node id.
 
+use crate::bundle::Bundle;
 use anyhow::{Context, Result};
 use r3dp_schemas::Stage;
 use r3dp_settings::Pipeline;
@@ -30,6 +31,8 @@ pub struct ServiceArgs {
 pub struct Service {
     pub stage: Stage,
     pub settings: Pipeline,
+    /// The trained policy bundle, checked against the settings.
+    pub bundle: Option<Bundle>,
     /// The node's output folder.
     pub out: PathBuf,
     pub fault_crash_after: Option<u64>,
@@ -42,6 +45,15 @@ impl ServiceArgs {
         let settings = Pipeline::load(&self.config)
             .map_err(anyhow::Error::msg)
             .with_context(|| format!("{}: loading its config", stage.service_name()))?;
+        // The same check and message as `r3dp check` (file:line: key: message).
+        let bundle = crate::bundle::check(&settings).map_err(|e| {
+            let text = std::fs::read_to_string(&self.config).unwrap_or_default();
+            anyhow::anyhow!(
+                "{}:{}: {e}",
+                self.config.display(),
+                r3dp_settings::line_of(&text, &e.key).unwrap_or(0)
+            )
+        })?;
         let node = self
             .node
             .clone()
@@ -54,6 +66,7 @@ impl ServiceArgs {
             stage,
             out: settings.node_out(&node),
             settings,
+            bundle,
             fault_crash_after: self.fault_crash_after,
             fault_hang_after: self.fault_hang_after,
         })

@@ -117,3 +117,47 @@ mod tests {
         );
     }
 }
+
+/// Steps of chunk `h` that are stale at `now_ns`: already past when it arrives. Receding
+/// execution: step `k` is due at `t_obs + k·dt` (step 0, due at the observation itself, always is).
+/// Chunk execution (`chunk_steps` = `n_action_steps`): step `k` drives the period after its due
+/// time, as in training, so it is stale once `t_obs + (k+1)·dt` has passed; only the first
+/// `chunk_steps` count, the ones that are executed.
+pub fn stale_steps(
+    h: &r3dp_schemas::ActionChunkHeader,
+    now_ns: u64,
+    chunk_steps: Option<u32>,
+) -> u64 {
+    match chunk_steps {
+        Some(n) => (0..n.min(h.horizon))
+            .filter(|&k| h.step_time_ns(k + 1) <= now_ns)
+            .count() as u64,
+        None => (0..h.horizon)
+            .filter(|&k| h.step_time_ns(k) <= now_ns)
+            .count() as u64,
+    }
+}
+
+#[cfg(test)]
+mod stale_tests {
+    use super::*;
+
+    #[test]
+    fn a_step_is_stale_once_the_period_it_drives_has_begun_or_passed() {
+        let h = r3dp_schemas::ActionChunkHeader {
+            t_obs_ns: 1_000,
+            dt_ns: 100,
+            horizon: 8,
+            ..Default::default()
+        };
+        // Receding: step 0 is due at the observation itself.
+        assert_eq!(stale_steps(&h, 1_000, None), 1);
+        assert_eq!(stale_steps(&h, 1_250, None), 3);
+        // Chunk execution: step k drives [t_obs + k·dt, t_obs + (k+1)·dt); a chunk back within
+        // the first period loses nothing, one 250 ns late loses steps 0 and 1.
+        assert_eq!(stale_steps(&h, 1_050, Some(8)), 0);
+        assert_eq!(stale_steps(&h, 1_250, Some(8)), 2);
+        // Only the executed steps count.
+        assert_eq!(stale_steps(&h, 9_000, Some(4)), 4);
+    }
+}

@@ -145,21 +145,22 @@ pub fn train_policy(a: TrainPolicyArgs) -> Result<i32> {
 #[derive(clap::Args)]
 pub struct EvalPolicyArgs {
     /// Exported policy weights (`<run>/weights.safetensors` or a shipped file, with its `.json`).
-    #[arg(long)]
-    checkpoint: PathBuf,
+    #[arg(long, required_unless_present = "live")]
+    checkpoint: Option<PathBuf>,
     /// The task to run (the policy's own).
-    #[arg(long)]
-    task: String,
+    #[arg(long, required_unless_present = "live")]
+    task: Option<String>,
     /// Closed-loop episodes.
     #[arg(long, default_value_t = 100)]
     episodes: usize,
     /// The first episode seed (the seeds must not overlap the training episodes').
-    #[arg(long)]
-    seed_start: u64,
+    #[arg(long, required_unless_present = "live")]
+    seed_start: Option<u64>,
     /// R3DP: policy inferences per key frame (default: the τ it was trained with).
     #[arg(long)]
     tau: Option<u64>,
-    /// Write eval_info.json, the table (eval.md) and the GIF here.
+    /// Write eval_info.json, the table (eval.md) and the GIF here (with --live: the run's output
+    /// folder, overriding the config's `out`).
     #[arg(long)]
     out: Option<PathBuf>,
     /// Episodes in the GIF (0: none).
@@ -168,23 +169,39 @@ pub struct EvalPolicyArgs {
     /// Kernel threads (0 = every core).
     #[arg(long, default_value_t = 0)]
     threads: usize,
+    /// Through the five services instead of in process: a pipeline config with a bundle (e.g.
+    /// configs/r3dp-pick-place.toml), run until `--episodes` have finished; the episodes' seeds are
+    /// the config's `sim_seed` onwards. Prints the success rate next to the latency table.
+    #[arg(long, conflicts_with_all = ["checkpoint", "task", "seed_start", "tau"])]
+    live: Option<PathBuf>,
+    /// With --live: the mode, overriding the config's (`lockstep`: deterministic, simulated time).
+    #[arg(long, value_enum, requires = "live")]
+    mode: Option<r3dp_settings::Mode>,
 }
 
 /// `r3dp eval policy`. Returns the exit code (2: bad flags or seeds).
 pub fn eval_policy(a: EvalPolicyArgs) -> Result<i32> {
+    if let Some(config) = &a.live {
+        return crate::up_cmd::eval_live(config, a.episodes as u64, a.mode, a.out.clone());
+    }
+    let (Some(checkpoint), Some(task), Some(seed_start)) = (&a.checkpoint, &a.task, a.seed_start)
+    else {
+        eprintln!("error: --checkpoint, --task and --seed-start are needed without --live");
+        return Ok(2);
+    };
     set_threads(a.threads);
-    let task = match Task::parse(&a.task) {
+    let task = match Task::parse(task) {
         Ok(t) => t,
         Err(e) => {
             eprintln!("error: {e}");
             return Ok(2);
         }
     };
-    let net = PolicyNet::load(&a.checkpoint)?;
+    let net = PolicyNet::load(checkpoint)?;
     let opts = closed_loop::EvalOptions {
         task,
         episodes: a.episodes,
-        seed_start: a.seed_start,
+        seed_start,
         tau: a.tau,
         gif: a
             .out
@@ -197,7 +214,7 @@ pub fn eval_policy(a: EvalPolicyArgs) -> Result<i32> {
         eprintln!("error: {e}");
         return Ok(2);
     }
-    let info = closed_loop::evaluate(&a.checkpoint, &net, &opts, &mut |d, n, r| {
+    let info = closed_loop::evaluate(checkpoint, &net, &opts, &mut |d, n, r| {
         eprint!(
             "\repisode {d}/{n}: seed {} {} in {} steps   ",
             r.seed,
@@ -208,10 +225,10 @@ pub fn eval_policy(a: EvalPolicyArgs) -> Result<i32> {
     eprintln!();
     let md = format!(
         "`r3dp eval policy --checkpoint {} --task {} --episodes {} --seed-start {}{}`\n\n{}",
-        a.checkpoint.display(),
+        checkpoint.display(),
         task,
         a.episodes,
-        a.seed_start,
+        seed_start,
         a.tau.map_or(String::new(), |t| format!(" --tau {t}")),
         closed_loop::markdown(&info)
     );

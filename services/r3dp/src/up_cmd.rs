@@ -60,6 +60,10 @@ pub fn up(a: UpArgs) -> Result<i32> {
             return Ok(USAGE);
         }
     };
+    if let Err(e) = check_bundle(&config) {
+        eprintln!("error: {e}");
+        return Ok(USAGE);
+    }
     r3dp_transport::shutdown::install()?;
     let p = &config.pipeline;
     println!(
@@ -102,16 +106,151 @@ pub fn up(a: UpArgs) -> Result<i32> {
     })
 }
 
+/// `r3dp eval policy --live CONFIG --episodes N`: the config's bundle in closed loop through the
+/// five services until `episodes` simulator episodes have finished (seeds `sim_seed` onwards, refused
+/// where they overlap the policy's training episodes); returns the exit code.
+pub fn eval_live(
+    file: &std::path::Path,
+    episodes: u64,
+    mode: Option<r3dp_settings::Mode>,
+    out: Option<PathBuf>,
+) -> Result<i32> {
+    let config = Config::load(file).and_then(|mut c| {
+        c.apply(&Overrides {
+            mode,
+            out,
+            duration: Some(0.0),
+            ..Overrides::default()
+        })?;
+        Ok(c)
+    });
+    let mut config = match config {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return Ok(USAGE);
+        }
+    };
+    let p = config.pipeline.clone();
+    let bundle = match r3dp_pipeline::bundle::check(&p) {
+        Ok(Some(b)) => b,
+        Ok(None) => {
+            eprintln!(
+                "error: {}: --live evaluates a trained policy: set [pipeline.models] bundle",
+                config.file
+            );
+            return Ok(USAGE);
+        }
+        Err(e) => {
+            eprintln!(
+                "error: {}:{}: {e}",
+                config.file,
+                r3dp_settings::line_of(&config.text, &e.key).unwrap_or(0)
+            );
+            return Ok(USAGE);
+        }
+    };
+    if p.camera.source != Source::Sim || episodes == 0 {
+        eprintln!(
+            "error: --live runs simulator episodes: the config's camera must be source = \"sim\" \
+             and --episodes at least 1"
+        );
+        return Ok(USAGE);
+    }
+    let seeds = p.camera.sim_seed..p.camera.sim_seed.saturating_add(episodes);
+    if let Some(s) = bundle
+        .info
+        .train_seeds
+        .iter()
+        .copied()
+        .find(|s| seeds.contains(s))
+    {
+        eprintln!(
+            "error: {}: sim_seed {} + {episodes} episodes reach the policy's training seed {s}; \
+             evaluate on held-out seeds (e.g. sim_seed = {})",
+            config.file,
+            p.camera.sim_seed,
+            bundle.info.train_seeds.iter().max().map_or(0, |m| m + 1)
+        );
+        return Ok(USAGE);
+    }
+    for n in &mut config.nodes {
+        if n.stage == Some(r3dp_schemas::Stage::Camera) {
+            n.args
+                .extend(["--episodes".to_owned(), episodes.to_string()]);
+        }
+    }
+    r3dp_transport::shutdown::install()?;
+    println!(
+        "r3dp eval policy --live {}: {} ({} {}, τ = {}, {} execution) on {} seeds {}–{}",
+        config.file,
+        bundle.policy.display(),
+        bundle.info.variant.name(),
+        p.mode.as_str(),
+        p.tau,
+        p.execution.as_str(),
+        p.camera.task,
+        seeds.start,
+        seeds.end - 1
+    );
+    let run = Supervisor::new(config.clone()).run_until(|s| s.camera_finished)?;
+    println!("{}", r3dp_supervisor::report(&config, &run)?);
+    Ok(match run.outcome {
+        Outcome::Completed => 0,
+        Outcome::Interrupted => {
+            println!("stopped by signal");
+            0
+        }
+        Outcome::Failed(why) => {
+            eprintln!("error: pipeline shut down: {why}");
+            1
+        }
+    })
+}
+
 #[derive(clap::Args)]
 pub struct CheckArgs {
     /// Pipeline config (TOML).
     config: PathBuf,
 }
 
+/// The trained bundle's fit check (the services run the same one at start-up), as
+/// `file:line: key: message`; the bundle's one-line description when there is one.
+fn check_bundle(c: &Config) -> Result<Option<String>, String> {
+    match r3dp_pipeline::bundle::check(&c.pipeline) {
+        Ok(b) => Ok(b.map(|b| {
+            format!(
+                "bundle {}: {} policy for {} (step {}), teacher {}{}",
+                b.policy.display(),
+                b.info.variant.name(),
+                b.info.task,
+                b.info.provenance.step,
+                b.teacher.display(),
+                b.tfpnet
+                    .as_ref()
+                    .map_or(String::new(), |t| format!(", TFPNet {}", t.display()))
+            )
+        })),
+        Err(e) => Err(format!(
+            "{}:{}: {e}",
+            c.file,
+            r3dp_settings::line_of(&c.text, &e.key).unwrap_or(0)
+        )),
+    }
+}
+
 /// Validates without starting anything; returns the exit code.
 pub fn check(a: CheckArgs) -> i32 {
-    match Config::load(&a.config) {
-        Ok(c) => {
+    match Config::load(&a.config)
+        .map_err(|e| e.to_string())
+        .and_then(|c| {
+            let b = check_bundle(&c)?;
+            Ok((c, b))
+        }) {
+        Ok((c, bundle)) => {
+            if let Some(b) = bundle {
+                println!("{b}");
+            }
             println!(
                 "{}: ok — {} services, start order: {}",
                 c.file,

@@ -46,6 +46,13 @@ fn settings(
             "--task" => p.camera.task = value(),
             "--replay" => p.camera.replay = Some(value().into()),
             "--speed" => p.camera.speed = value().parse().unwrap(),
+            "--sim-seed" => p.camera.sim_seed = value().parse().unwrap(),
+            "--bundle" => p.models.bundle = Some(value().into()),
+            "--execution" => {
+                p.execution =
+                    <r3dp_settings::Execution as clap::ValueEnum>::from_str(&value(), false)
+                        .unwrap()
+            }
             other => rest.push(other.to_owned()),
         }
     }
@@ -98,16 +105,28 @@ impl Pipeline {
         out: &std::path::Path,
         slow_extra: &[&str],
     ) -> Self {
+        Self::start_all(ns, mode, tau, out, &[], slow_extra)
+    }
+
+    /// As `start`, with settings flags (`--bundle`, `--execution`, …) for every service and extra
+    /// arguments for the slow encoder.
+    fn start_all(
+        ns: &Namespace,
+        mode: &str,
+        tau: u64,
+        out: &std::path::Path,
+        common: &[&str],
+        slow_extra: &[&str],
+    ) -> Self {
         let mut services = Vec::new();
         for name in ["slow-encoder", "fast-encoder", "fuser", "policy"] {
-            let extra = if name == "slow-encoder" {
-                slow_extra
-            } else {
-                &[]
-            };
+            let mut extra = common.to_vec();
+            if name == "slow-encoder" {
+                extra.extend_from_slice(slow_extra);
+            }
             services.push((
                 name,
-                ChildGuard::spawn(command(name, ns, mode, tau, out, extra)),
+                ChildGuard::spawn(command(name, ns, mode, tau, out, &extra)),
             ));
         }
         for (_, s) in &mut services {
@@ -401,6 +420,146 @@ fn a_lockstep_simulator_run_is_bit_identical_when_a_service_is_slower() {
     );
 }
 
+/// The shipped R3DP policy bundle (policy, teacher and TFPNet in `checkpoints/`).
+const BUNDLE: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/../../checkpoints/policy-r3dp-pick-place.safetensors"
+);
+
+/// The shipped bundle through the five processes with chunk execution on simulated time: one
+/// observation frame per chunk, all 8 of whose steps are executed (none stale, no period without a
+/// step), and key frames every τ observations *of each episode* — they restart at the reset, so
+/// every R3DF derives from an S3DF of its own episode. 17 observations are 16 executed chunks,
+/// 128 control steps: more than pick-place's 120-step limit, so the run crosses a reset whether the
+/// policy succeeds or not.
+#[test]
+fn the_trained_bundle_executes_chunks_and_restarts_key_frames_at_every_episode() {
+    let _one = one_pipeline();
+    let (frames, tau) = (17u64, 4u64);
+    let ns = Namespace::unique("bundle");
+    let out = std::env::temp_dir().join(format!("r3dp-pipeline-{ns}"));
+    let common = [
+        "--bundle",
+        BUNDLE,
+        "--execution",
+        "chunk",
+        "--source",
+        "sim",
+        "--task",
+        "pick-place",
+        "--sim-seed",
+        "100000",
+    ];
+    let mut p = Pipeline::start_all(&ns, "lockstep", tau, &out, &common, &[]);
+    let tp = Transport::new(&ns, "test-taps").unwrap();
+    let mut frames_in = tp
+        .subscriber::<r3dp_schemas::FrameHeader>(
+            Stream::Frames,
+            ReadMode::Queue,
+            PortOptions::default().delivery(Delivery::Lossless { depth: 4 }),
+        )
+        .unwrap();
+    let mut taps = Taps::open(&tp);
+    let n = frames.to_string();
+    let mut cam_args = common.to_vec();
+    cam_args.extend(["--frames", n.as_str(), "--wait-subscribers", "4"]);
+    p.start_camera_with(&ns, "lockstep", tau, &out, &cam_args);
+    let mut episode_frame = BTreeMap::new();
+    let mut seen = Seen::default();
+    let deadline = Instant::now() + Duration::from_secs(300);
+    while (seen.actions.len() as u64) < frames && Instant::now() < deadline {
+        while let Some(s) = frames_in.try_next().unwrap() {
+            episode_frame.insert(s.header().frame_id, u64::from(s.header().episode_frame));
+        }
+        taps.drain(&mut seen);
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    std::thread::sleep(Duration::from_millis(300));
+    taps.drain(&mut seen);
+    let mut stdout = p.stop();
+    let _ = std::fs::remove_dir_all(&out);
+    let ids: Vec<u64> = (0..frames).collect();
+    assert_eq!(seen.actions.keys().copied().collect::<Vec<_>>(), ids);
+    assert_eq!(episode_frame.keys().copied().collect::<Vec<_>>(), ids);
+    let resets: Vec<u64> = ids
+        .iter()
+        .copied()
+        .filter(|&id| id > 0 && episode_frame[&id] == 0)
+        .collect();
+    assert!(!resets.is_empty(), "no episode ended in 128 steps");
+    for id in ids {
+        let ef = episode_frame[&id];
+        let start = id - ef;
+        assert_eq!(seen.r3df_key[&id].len(), 1, "frame {id}: R3DF count");
+        assert_eq!(
+            seen.r3df_key[&id][0],
+            start + ef - ef % tau,
+            "frame {id} (frame {ef} of the episode from {start}): key frame"
+        );
+    }
+    let cam = stdout.remove("camera").unwrap();
+    let line = cam
+        .lines()
+        .find(|l| l.starts_with("sent "))
+        .unwrap_or_else(|| panic!("no camera report in: {cam}"));
+    let chunks = count_before(line, "chunks");
+    assert_eq!(chunks, frames, "{line}");
+    assert_eq!(count_before(line, "steps executed"), 8 * chunks, "{line}");
+    assert_eq!(count_before(line, "stale steps"), 0, "{line}");
+    assert_eq!(count_before(line, "periods held pose"), 0, "{line}");
+    // Every executed chunk runs its 8 periods, except that an episode's end cuts its chunk short
+    // (by at most 7).
+    let ended = count_before(line, "episodes ended");
+    assert!(ended as usize >= resets.len(), "{line}");
+    let applied = count_before(line, "policy steps applied");
+    let full = 8 * (frames - 1);
+    assert!(
+        applied <= full && applied + 7 * ended >= full,
+        "{applied} steps for {} executed chunks, {ended} episodes ended: {line}",
+        frames - 1
+    );
+}
+
+/// A bundle that does not fit the config is refused by `r3dp check` and by a service at start-up
+/// with the same `key: message`, before anything runs.
+#[test]
+fn a_bundle_that_does_not_fit_is_refused_by_check_and_by_the_services_alike() {
+    let dir = std::env::temp_dir().join(format!("r3dp-bundle-misfit-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let text = include_str!("../../../configs/default.toml")
+        .replace("mode = \"realtime\"", "mode = \"naive\"")
+        .replace(
+            "preset = \"cpu\"",
+            &format!("preset = \"cpu\"\nbundle = {BUNDLE:?}"),
+        )
+        .replace("execution = \"receding\"", "execution = \"chunk\"");
+    let file = dir.join("misfit.toml");
+    std::fs::write(&file, text).unwrap();
+    let message = |stderr: &[u8]| -> String {
+        let s = String::from_utf8_lossy(stderr);
+        s.lines()
+            .find_map(|l| l.split_once("pipeline.mode: ").map(|(_, m)| m.to_owned()))
+            .unwrap_or_else(|| panic!("no pipeline.mode error in: {s}"))
+    };
+    let check = Command::new(R3DP).arg("check").arg(&file).output().unwrap();
+    assert_eq!(check.status.code(), Some(2), "{check:?}");
+    let want = message(&check.stderr);
+    assert!(want.contains("the bundle's policy is r3dp"), "{want}");
+    for service in ["fuser", "policy"] {
+        let o = Command::new(R3DP)
+            .args([service, "--config"])
+            .arg(&file)
+            .output()
+            .unwrap();
+        assert!(
+            !o.status.success(),
+            "{service} started with a misfit bundle"
+        );
+        assert_eq!(message(&o.stderr), want, "{service}");
+    }
+    let _ = std::fs::remove_dir_all(dir);
+}
+
 /// A scripted-expert pick-place episode of `seed` recorded to `path`.
 fn record_pick_place(seed: u64, config: r3dp_sim::EnvConfig, path: &std::path::Path) {
     r3dp_sim::episode::record(r3dp_sim::Task::PickPlace, seed, config, path, || {}).unwrap();
@@ -672,7 +831,7 @@ fn count_after(text: &str, label: &str) -> u64 {
 /// VGGT's S3DF of synthetic frame `id`, computed in this process with the services' models.
 fn expected_s3df(ns: &Namespace, mode: &str, tau: u64, id: u64) -> Vec<f32> {
     let (p, _) = settings(ns, mode, tau, std::path::Path::new("/tmp"), &[]);
-    let vggt = r3dp_pipeline::models::vggt(&p).unwrap();
+    let vggt = r3dp_pipeline::models::vggt(&p, None).unwrap();
     let probe = r3dp_transport::pattern::frame_header(0, p.views, p.height, p.width, p.proprio_dim);
     let mut payload = vec![0u8; r3dp_schemas::WireHeader::payload_bytes(&probe).unwrap()];
     let h = r3dp_pipeline::camera::synthetic::frame(&p, id, &mut payload);

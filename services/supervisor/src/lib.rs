@@ -26,6 +26,7 @@ pub fn report(config: &Config, run: &RunReport) -> Result<String, r3dp_telemetry
         let mut files: Vec<_> = entries
             .filter_map(|e| e.ok().map(|e| e.path()))
             .filter(|p| p.extension().is_some_and(|x| x == "json"))
+            .filter(|p| !p.ends_with(r3dp_telemetry::episodes::FILE))
             .collect();
         files.sort();
         for f in files {
@@ -64,6 +65,24 @@ pub fn report(config: &Config, run: &RunReport) -> Result<String, r3dp_telemetry
             get(|h| h.deadline_misses),
             get(|h| h.dropped)
         );
+    }
+    // Closed-loop outcomes of a simulator camera, next to the latency table (this run's only).
+    let _ = std::fs::remove_file(out.join(r3dp_telemetry::episodes::FILE));
+    for n in &config.nodes {
+        let f = config.node_out(n).join(r3dp_telemetry::episodes::FILE);
+        let Ok(text) = std::fs::read_to_string(&f) else {
+            continue;
+        };
+        match serde_json::from_str::<r3dp_telemetry::episodes::Episodes>(&text) {
+            Ok(e) => {
+                let _ = writeln!(s, "\nepisodes ({}): {}", n.id, e.line());
+                r3dp_telemetry::write_atomic(
+                    &out.join(r3dp_telemetry::episodes::FILE),
+                    text.as_bytes(),
+                )?;
+            }
+            Err(e) => tracing::warn!(file = %f.display(), error = %e, "unreadable episodes file"),
+        }
     }
     let _ = write!(
         s,

@@ -44,13 +44,13 @@ pub enum Mode {
     /// Deployment: the fast encoder never waits; it rebases on every newer S3DF.
     #[default]
     Realtime,
-    /// Deterministic: key frames are ids ≡ 0 (mod τ), the fast encoder waits for their S3DF, every
-    /// stream is lossless, and a simulator camera runs on simulated time.
+    /// Deterministic: key frames are every τ-th frame of each episode, the fast encoder waits for
+    /// their S3DF, every stream is lossless, and a simulator camera runs on simulated time.
     Lockstep,
     /// VGGT on every frame, no TFPNet (DP+VGGT); deterministic like lockstep.
     Naive,
     /// The paper's measurement setup: VGGT in line inside the fast encoder on the key frames
-    /// (ids ≡ 0 mod τ), TFPNet on the others; no slow-encoder process.
+    /// (every τ-th frame of each episode), TFPNet on the others; no slow-encoder process.
     Inline,
 }
 
@@ -69,6 +69,32 @@ impl Mode {
     /// on any machine at any speed.
     pub fn is_deterministic(self) -> bool {
         matches!(self, Self::Lockstep | Self::Naive)
+    }
+}
+
+/// How the camera executes the policy's action chunks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Execution {
+    /// Replan every control period: one frame (and one inference) per period; each period applies
+    /// the newest chunk's due step. What the random-weight presets and their goldens use.
+    #[default]
+    Receding,
+    /// As the policies are trained (Diffusion Policy's `n_action_steps`): one observation frame per
+    /// chunk, whose first `n_action_steps` steps are executed, one per control period, before the
+    /// next observation. A frame is then one inference, so τ counts inferences (the paper's τ table).
+    /// The simulator camera only; a replay publishes its frames as recorded (a session recorded
+    /// with chunk execution already has one frame per chunk).
+    Chunk,
+}
+
+impl Execution {
+    /// The config's spelling.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Receding => "receding",
+            Self::Chunk => "chunk",
+        }
     }
 }
 
@@ -132,9 +158,11 @@ impl Default for Camera {
 pub struct Models {
     /// Model sizes: `cpu` (the services' presets; the paper presets are for the perf harness).
     pub preset: String,
-    /// A trained model bundle (one safetensors file with every service's weights), relative to the
-    /// config's folder. Loading it is the next step (training issues); today the key is checked and
-    /// refused with a clear error, so no run silently uses random weights instead.
+    /// A trained policy bundle, relative to the config's folder: the policy's weights (`r3dp train
+    /// export`) with their `.json` beside them (variant, normalisers, the settings it was trained
+    /// with), and the teacher VGGT and TFPNet files that description names, looked up in the same
+    /// folder. Every service loads its part; `r3dp check` and each service at start-up refuse a
+    /// bundle that does not fit the pipeline. Without it every network has seeded random weights.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub bundle: Option<PathBuf>,
     /// Trained weights of the slow encoder's VGGT (the teacher, `r3dp train export`), relative to the
@@ -179,8 +207,14 @@ pub struct Pipeline {
     pub proprio_dim: u32,
     /// Action values per step (the simulator's: x, y, z, yaw, grip per arm).
     pub action_dim: u32,
-    /// Camera rate in Hz, also the action step period.
+    /// Camera rate in Hz, also the action step period (the control rate; with chunk execution the
+    /// camera observes once per `n_action_steps` periods).
     pub rate_hz: f64,
+    /// How action chunks are executed: `receding` (replan every period) or `chunk`.
+    pub execution: Execution,
+    /// Steps of each chunk executed before the next observation (`execution = "chunk"`), 1..=8
+    /// (the chunk's horizon); Diffusion Policy's and the paper's 8.
+    pub n_action_steps: u32,
     /// Seed of the random weights and the diffusion noise.
     pub seed: u64,
     /// Run time in seconds; 0 = until SIGINT/SIGTERM.
@@ -207,6 +241,8 @@ impl Default for Pipeline {
             proprio_dim: r3dp_sim::PROPRIO_DIM as u32,
             action_dim: r3dp_sim::ACTION_DIM as u32,
             rate_hz: 10.0,
+            execution: Execution::Receding,
+            n_action_steps: 8,
             seed: 0,
             duration: 0.0,
             out: PathBuf::from("runs/pipeline"),
@@ -389,6 +425,15 @@ impl Pipeline {
                 format!("{}: expected > 0", self.rate_hz),
             ));
         }
+        if !(1..=8).contains(&self.n_action_steps) {
+            return Err(bad(
+                "pipeline.n_action_steps",
+                format!(
+                    "{}: expected 1..=8 (at most the chunk's horizon)",
+                    self.n_action_steps
+                ),
+            ));
+        }
         if !(self.duration >= 0.0 && self.duration.is_finite()) {
             return Err(bad(
                 "pipeline.duration",
@@ -443,17 +488,28 @@ impl Pipeline {
             if !b.is_file() {
                 return Err(bad(
                     "pipeline.models.bundle",
-                    format!("model bundle {} does not exist", b.display()),
+                    format!(
+                        "model bundle {} does not exist (make it with `r3dp train policy` and \
+                         `r3dp train export`)",
+                        b.display()
+                    ),
                 ));
             }
-            return Err(bad(
-                "pipeline.models.bundle",
-                format!(
-                    "{}: loading trained weights into the services is not implemented yet (they \
-                     run seeded random weights); remove the key",
-                    b.display()
-                ),
-            ));
+            for (key, set) in [
+                ("pipeline.models.vggt", m.vggt.is_some()),
+                ("pipeline.models.tfpnet", m.tfpnet.is_some()),
+            ] {
+                if set {
+                    return Err(bad(
+                        key,
+                        format!(
+                            "the bundle {} names the frozen networks its policy was trained on; \
+                             remove this key (another network would feed it features it never saw)",
+                            b.display()
+                        ),
+                    ));
+                }
+            }
         }
         Ok(())
     }
@@ -562,6 +618,16 @@ impl Pipeline {
     /// The camera control period.
     pub fn period(&self) -> Duration {
         Duration::from_secs_f64(1.0 / self.rate_hz)
+    }
+
+    /// Time between frames: the control period, or with chunk execution `n_action_steps` of them
+    /// (one observation per chunk). A stage's output is late (a deadline miss) when it is not done
+    /// before the next frame is captured.
+    pub fn frame_period(&self) -> Duration {
+        match self.execution {
+            Execution::Receding => self.period(),
+            Execution::Chunk => self.period() * self.n_action_steps,
+        }
     }
 
     /// The output folder of node `id`.
@@ -674,16 +740,43 @@ mod tests {
         p.validate().unwrap();
     }
 
+    /// The file checks here; whether the bundle fits the pipeline is the services' check
+    /// (`r3dp_pipeline::bundle`), which reads the weights.
     #[test]
-    fn a_bundle_that_exists_is_refused_until_the_services_can_load_it() {
+    fn a_bundle_is_resolved_and_excludes_separate_frozen_networks() {
         let dir = tempfile::tempdir().unwrap();
         std::fs::write(dir.path().join("r3dp.safetensors"), b"x").unwrap();
         let mut p =
             Pipeline::from_toml("[pipeline.models]\nbundle = \"r3dp.safetensors\"\n").unwrap();
         p.resolve_paths(dir.path());
         assert!(p.models.bundle.as_ref().unwrap().is_absolute());
+        p.validate().unwrap();
+        std::fs::write(dir.path().join("t.safetensors"), b"x").unwrap();
+        p.models.tfpnet = Some(dir.path().join("t.safetensors"));
         let e = p.validate().unwrap_err();
-        assert!(e.message.contains("not implemented yet"), "{e}");
+        assert_eq!(e.key, "pipeline.models.tfpnet");
+        assert!(e.message.contains("remove this key"), "{e}");
+    }
+
+    #[test]
+    fn chunk_execution_is_spelled_and_its_steps_bounded() {
+        let p =
+            Pipeline::from_toml("[pipeline]\nexecution = \"chunk\"\nn_action_steps = 4\n").unwrap();
+        assert_eq!((p.execution, p.n_action_steps), (Execution::Chunk, 4));
+        assert_eq!(Pipeline::default().execution, Execution::Receding);
+        for bad_steps in [0, 9] {
+            let q = Pipeline {
+                n_action_steps: bad_steps,
+                ..Pipeline::default()
+            };
+            assert_eq!(q.validate().unwrap_err().key, "pipeline.n_action_steps");
+        }
+        assert!(Pipeline::from_toml("[pipeline]\nexecution = \"replan\"\n").is_err());
+        let q = Pipeline {
+            execution: Execution::Chunk,
+            ..Pipeline::default()
+        };
+        q.validate().unwrap();
     }
 
     #[test]

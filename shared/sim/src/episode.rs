@@ -269,6 +269,12 @@ pub fn decode_frame(
     Ok((h, data[n..].to_vec()))
 }
 
+/// Whether a recording is an episode file (`r3dp record`: one episode, frame ids from 0) rather than
+/// a session (`r3dp up --record`, whose frames carry the live camera's episode counters).
+pub fn is_episode(rec: &Recording) -> bool {
+    rec.metadata.contains_key(META)
+}
+
 impl Episode {
     /// Reads and checks an episode file.
     pub fn read(path: &Path) -> Result<Self, Error> {

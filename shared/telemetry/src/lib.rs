@@ -10,6 +10,7 @@
 //!   time unit and counts as plain numbers.
 //! - [`Memory`] samples the process's resident set and shared-memory mappings for heartbeats.
 //! - [`Heartbeat`] is the service heartbeat written to `<out>/health/<stage>.json`.
+//! - [`episodes`]: closed-loop episode outcomes and their success rate with a Wilson interval.
 //!
 //! ```
 //! use r3dp_telemetry::Histograms;
@@ -21,6 +22,7 @@
 //! assert!((49_900..=50_100).contains(&s.p50_ns));
 //! ```
 
+pub mod episodes;
 mod heartbeat;
 mod histograms;
 mod memory;

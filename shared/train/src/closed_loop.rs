@@ -81,18 +81,7 @@ pub struct EvalInfo {
     pub video_paths: Vec<PathBuf>,
 }
 
-/// The Wilson score interval of `k` successes in `n` trials at `z` (1.96: 95 %), as fractions.
-pub fn wilson(k: usize, n: usize, z: f64) -> (f64, f64) {
-    if n == 0 {
-        return (0.0, 1.0);
-    }
-    let (n, p) = (n as f64, k as f64 / n as f64);
-    let z2 = z * z;
-    let denom = 1.0 + z2 / n;
-    let centre = (p + z2 / (2.0 * n)) / denom;
-    let half = z * (p * (1.0 - p) / n + z2 / (4.0 * n * n)).sqrt() / denom;
-    ((centre - half).max(0.0), (centre + half).min(1.0))
-}
+pub use r3dp_telemetry::episodes::wilson;
 
 /// Refuses evaluation seeds that the policy was trained on, and another task.
 pub fn check_seeds(net: &PolicyNet, opts: &EvalOptions) -> Result<()> {
@@ -359,28 +348,4 @@ pub fn markdown(e: &EvalInfo) -> String {
             .map_or("—".into(), |s| format!("{s:.1}")),
         a.pc_grasped,
     )
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn wilson_matches_hand_computed_intervals() {
-        // 8 / 10: centre (0.8 + 0.19208) / 1.38416, half 1.96·√(0.016 + 0.0009604) / 1.38416.
-        let (lo, hi) = wilson(8, 10, 1.96);
-        assert!(
-            (lo - 0.4901).abs() < 1e-4 && (hi - 0.9433).abs() < 1e-4,
-            "{lo} {hi}"
-        );
-        // 0 / 100 and 100 / 100 stay inside [0, 1] and are not degenerate.
-        let (lo, hi) = wilson(0, 100, 1.96);
-        assert!(lo.abs() < 1e-12 && (hi - 0.0370).abs() < 1e-4, "{lo} {hi}");
-        let (lo, hi) = wilson(100, 100, 1.96);
-        assert!(
-            (lo - 0.9630).abs() < 1e-4 && (hi - 1.0).abs() < 1e-12,
-            "{lo} {hi}"
-        );
-        assert_eq!(wilson(0, 0, 1.96), (0.0, 1.0));
-    }
 }

@@ -439,11 +439,29 @@ impl PolicyNet {
         Ok(self.head.loss(&x0, &cond, &noise, timesteps)?)
     }
 
-    /// The action chunk (`horizon × A`, raw units) for one observation, from the noise of `seed`.
+    /// The action chunk (`horizon × A`, raw units) for one observation, from the noise of `seed`:
+    /// [`Self::condition`] then [`Self::sample`].
     pub fn act(&self, obs: &Observation, feat: Option<&Tensor>, seed: u64) -> Result<Vec<f32>> {
+        let cond = self.condition(obs, feat)?;
+        self.sample(&cond, seed)
+    }
+
+    /// One observation's conditioning `(1, embedding + proprio)`: the encoder's half of [`Self::act`]
+    /// (the pipeline's fuser); `feat` `(taps, V, P, D)` for the 3-D variants.
+    pub fn condition(&self, obs: &Observation, feat: Option<&Tensor>) -> Result<Tensor> {
         let feats: Vec<&Tensor> = feat.into_iter().collect();
-        let cond = self.cond(&[obs], feat.map(|_| &feats[..]))?;
-        Ok(self.head.act(&cond, seed)?)
+        self.cond(&[obs], feat.map(|_| &feats[..]))
+    }
+
+    /// The action chunk (`horizon × A`, raw units) from a conditioning, with the noise of `seed`:
+    /// the head's half of [`Self::act`] (the pipeline's policy service).
+    pub fn sample(&self, cond: &Tensor, seed: u64) -> Result<Vec<f32>> {
+        Ok(self.head.act(cond, seed)?)
+    }
+
+    /// Width of the conditioning [`Self::condition`] returns.
+    pub fn cond_dim(&self) -> usize {
+        self.encoder.embedding_dim() + PROPRIO_DIM
     }
 }
 

@@ -75,6 +75,8 @@ pub fn frame_header(
         width,
         pixel_format: PixelFormat::Rgb8Planar as u32,
         proprio_len,
+        // One long episode: key frames at ids ≡ 0 (mod τ).
+        episode_frame: frame_id as u32,
         ..Default::default()
     };
     for v in 0..(views as usize).min(MAX_VIEWS) {

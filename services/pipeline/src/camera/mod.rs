@@ -1,6 +1,8 @@
 //! The camera stage: publishes multi-view frames with `K`, `T_cw`, capture time and proprio at a fixed
 //! rate with consecutive ids, and executes the policy's chunks: a step whose due time has passed when
-//! its chunk arrives is stale and skipped (Diffusion Policy's latency rule). Sources, one module each:
+//! its chunk arrives is stale and skipped (Diffusion Policy's latency rule). With receding execution
+//! it publishes a frame every control period; with chunk execution (the simulator only) one frame per
+//! chunk, whose first `n_action_steps` steps are then executed one per period. Sources, one module each:
 //! [`sim`] (the built-in simulator in closed loop; on simulated time in the deterministic modes),
 //! [`replay`] (MCAP recordings) and [`synthetic`] (a moving pattern for tests).
 
@@ -12,7 +14,7 @@ use crate::monitor::Monitor;
 use crate::{ServiceArgs, wire};
 use anyhow::{Result, ensure};
 use r3dp_schemas::{ActionChunkHeader, FrameHeader, PixelFormat, Stage, Stream, clock};
-use r3dp_settings::{Mode, Pipeline, Source};
+use r3dp_settings::{Execution, Mode, Pipeline, Source};
 use r3dp_transport::{PortOptions, ReadMode, Subscriber, Transport, pattern, shutdown};
 use sim::{Due, SimSource};
 use std::hash::Hasher;
@@ -26,6 +28,10 @@ pub struct CameraArgs {
     /// Frames to publish; 0 = until SIGTERM (or the end of a replay).
     #[arg(long, default_value_t = 0)]
     pub frames: u64,
+    /// Simulator: stop once this many episodes have finished (0 = no limit); the closed-loop
+    /// evaluation through the services (`r3dp eval policy --live`).
+    #[arg(long, default_value_t = 0)]
+    pub episodes: u64,
     /// Frame readers (slow-encoder, fast-encoder, fuser, a recorder) to wait for before the first
     /// frame. Default: the mode's services (3; 2 in inline mode). The supervisor counts them from the
     /// config's `inputs`.
@@ -41,21 +47,25 @@ struct Executor {
     executed: u64,
     stale: u64,
     chunks: u64,
+    /// Chunk execution: the steps of each chunk that are executed (`n_action_steps`).
+    chunk_steps: Option<u32>,
 }
 
 impl Executor {
     fn execute(&mut self, h: &ActionChunkHeader, sim_frame: Option<u64>, lat: &mut Monitor) {
         let now = clock::monotonic_ns();
         lat.record_ns("action_latency", now.saturating_sub(h.t_obs_ns));
-        let late = match sim_frame {
-            // The next transition leads to frame `f + 1` and applies step `f + 1 − obs`.
-            Some(f) => (f + 1)
-                .saturating_sub(h.obs_frame_id)
-                .min(u64::from(h.horizon)),
-            None => (0..h.horizon).filter(|&k| h.step_time_ns(k) <= now).count() as u64,
+        let span = self.chunk_steps.map_or(h.horizon, |n| n.min(h.horizon));
+        let late = match (self.chunk_steps, sim_frame) {
+            // Chunk execution on simulated time: the world waited for the chunk.
+            (Some(_), Some(_)) => 0,
+            // Receding: the next transition leads to frame `f + 1` and applies step `f + 1 − obs`.
+            (None, Some(f)) => (f + 1).saturating_sub(h.obs_frame_id).min(u64::from(span)),
+            // The wall clock.
+            (_, None) => wire::stale_steps(h, now, self.chunk_steps),
         };
         self.stale += late;
-        self.executed += u64::from(h.horizon) - late;
+        self.executed += u64::from(span) - late;
         self.chunks += 1;
     }
 }
@@ -151,6 +161,22 @@ impl FrameSource {
         }
     }
 
+    /// Chunk execution: the simulator's current state as frame `id`.
+    fn observe(&mut self, id: u64, payload: &mut [u8]) -> Result<FrameHeader> {
+        match self {
+            Self::Sim(sim) => Ok(sim.observe(id, clock::monotonic_ns(), payload)),
+            _ => anyhow::bail!("chunk execution needs the simulator camera"),
+        }
+    }
+
+    /// Chunk execution: one control period; whether the episode ended.
+    fn period(&mut self, due: Due) -> Result<bool> {
+        match self {
+            Self::Sim(sim) => sim.period(due),
+            _ => anyhow::bail!("chunk execution needs the simulator camera"),
+        }
+    }
+
     fn report(&self) -> String {
         match self {
             Self::Sim(s) => s.report(),
@@ -175,6 +201,9 @@ fn default_readers(mode: Mode) -> usize {
 pub fn run(a: CameraArgs) -> Result<()> {
     let s = a.service.load(Stage::Camera)?;
     let p = &s.settings;
+    // This run's outcomes only (the supervisor reports the file if it exists).
+    let episodes_file = s.out.join(r3dp_telemetry::episodes::FILE);
+    let _ = std::fs::remove_file(&episodes_file);
     let mut source = FrameSource::open(p)?;
     // The deterministic modes run a simulator on simulated time: the world waits for each chunk.
     let simulated = p.mode.is_deterministic() && matches!(source, FrameSource::Sim(_));
@@ -210,7 +239,21 @@ pub fn run(a: CameraArgs) -> Result<()> {
         newest: None,
         simulated,
     };
-    while !shutdown::requested() && (a.frames == 0 || id < a.frames) {
+    // Chunk execution steps the simulator; other sources publish their frames as they come.
+    let chunked = p.execution == Execution::Chunk && matches!(source, FrameSource::Sim(_));
+    chunks.exec.chunk_steps = chunked.then_some(p.n_action_steps);
+    // Control periods stepped so far (chunk execution paces them, not the frames).
+    let mut periods = 0u64;
+    ensure!(
+        a.episodes == 0 || matches!(source, FrameSource::Sim(_)),
+        "--episodes counts simulator episodes; the {} camera has none",
+        p.camera.source.as_str()
+    );
+    let finished = |source: &FrameSource| match source {
+        FrameSource::Sim(sim) => a.episodes > 0 && sim.finished() >= a.episodes,
+        _ => false,
+    };
+    while !shutdown::requested() && (a.frames == 0 || id < a.frames) && !finished(&source) {
         lat.tick();
         if simulated && id > 0 {
             // Simulated time: the transition to frame `id` waits for the chunk of frame `id − 1`.
@@ -227,10 +270,39 @@ pub fn run(a: CameraArgs) -> Result<()> {
                 break;
             }
         }
+        if chunked && id > 0 {
+            // The chunk of frame `id − 1`: its first n steps, one per control period, until the
+            // episode ends (the next episode's first frame is observed at once).
+            for k in 0..p.n_action_steps {
+                periods += 1;
+                let at = if simulated {
+                    Due::Step(k)
+                } else {
+                    sleep_until(start + period.mul_f64(periods as f64));
+                    while chunks.take(None, id, &mut source, &mut lat)? {}
+                    // The boundary ends the period that step k drives: step k is due one
+                    // period back (`t_obs + k·dt`).
+                    let dt = period.as_nanos() as u64;
+                    Due::WallNs(clock::monotonic_ns().saturating_sub(dt))
+                };
+                if source.period(at)? {
+                    break;
+                }
+                lat.tick();
+            }
+            if shutdown::requested() || finished(&source) {
+                break;
+            }
+        }
         let mut loan = frames.loan(bytes)?;
-        let due = start + period.mul_f64(id as f64);
-        let Some(h) = source.next(p, id, due, simulated, loan.payload_mut())? else {
-            break;
+        let h = if chunked {
+            source.observe(id, loan.payload_mut())?
+        } else {
+            let due = start + period.mul_f64(id as f64);
+            let Some(h) = source.next(p, id, due, simulated, loan.payload_mut())? else {
+                break;
+            };
+            h
         };
         digest.write(&loan.payload_mut()[..h.proprio_offset() + 4 * h.proprio_len as usize]);
         *loan.header_mut() = h;
@@ -246,6 +318,12 @@ pub fn run(a: CameraArgs) -> Result<()> {
     }
     let exec = &chunks.exec;
     lat.finish()?;
+    if let FrameSource::Sim(sim) = &source {
+        let e = sim.episodes();
+        let json = serde_json::to_vec_pretty(&e)?;
+        r3dp_telemetry::write_atomic(&episodes_file, &json)?;
+        println!("episodes — {}", e.line());
+    }
     println!(
         "sent {id} frames (digest {:016x}); {} chunks, {} steps executed, {} stale steps skipped{}",
         digest.finish(),

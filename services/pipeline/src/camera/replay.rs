@@ -42,9 +42,15 @@ impl ReplaySource {
     fn load(&mut self, file: usize, p: &Pipeline) -> Result<()> {
         let path = &self.files[file];
         let rec = r3dp_recording::Recording::read(path)?;
+        // An episode file is one episode (its headers predate the episode counter); a session's
+        // frames keep the counters the live camera stamped.
+        let episode = r3dp_sim::episode::is_episode(&rec);
         let mut frames = Vec::new();
         for (i, m) in rec.on("/frames").enumerate() {
-            let (h, payload) = r3dp_sim::episode::decode_frame(path, i, &m.data)?;
+            let (mut h, payload) = r3dp_sim::episode::decode_frame(path, i, &m.data)?;
+            if episode {
+                h.episode_frame = i as u32;
+            }
             ensure!(
                 (h.num_views, h.height, h.width, h.proprio_len)
                     == (p.views, p.height, p.width, p.proprio_dim),

@@ -6,18 +6,26 @@
 //! `i − 1` to frame `i` applies step `i − obs` of the newest chunk — and the camera does not make that
 //! transition before the chunk of frame `i − 1` has arrived — so a run gives the same episodes on any
 //! machine at any speed. With zero latency both clocks pick the same step.
+//!
+//! With chunk execution the camera observes once per chunk and runs `n_action_steps` control
+//! periods between observations ([`SimSource::period`]); on simulated time period `k` applies step
+//! `k` — what the policy was trained on, a chunk's step 0 being the action taken at its observation
+//! — so a lockstep run executes every chunk exactly as `r3dp eval policy` does in process.
 
 use anyhow::Result;
 use r3dp_schemas::{ActionChunkHeader, FrameHeader};
 use r3dp_settings::Pipeline;
+use r3dp_telemetry::episodes::{EpisodeOutcome, Episodes};
 
 /// When a step is due.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Due {
     /// CLOCK_MONOTONIC now, ns.
     WallNs(u64),
-    /// The frame the transition leads to.
+    /// The frame the transition leads to (receding execution).
     Frame(u64),
+    /// Step `k` of the newest chunk (chunk execution on simulated time).
+    Step(u32),
 }
 
 /// The step of `h` that is due at `at`, if the chunk still covers it.
@@ -31,6 +39,7 @@ pub fn due_step(h: &ActionChunkHeader, at: Due) -> Option<u32> {
             let k = id.checked_sub(h.obs_frame_id)?;
             (k < u64::from(h.horizon)).then_some(k as u32)
         }
+        Due::Step(k) => (k < h.horizon).then_some(k),
     }
 }
 
@@ -46,6 +55,10 @@ pub struct SimSource {
     /// Transitions without a due step (the pose was held).
     held: u64,
     first_frame: bool,
+    /// Frames observed since the current episode began (the headers' `episode_frame`).
+    episode_frame: u32,
+    /// Finished episodes.
+    outcomes: Vec<EpisodeOutcome>,
 }
 
 impl SimSource {
@@ -68,10 +81,13 @@ impl SimSource {
             applied: 0,
             held: 0,
             first_frame: true,
+            episode_frame: 0,
+            outcomes: Vec::new(),
         })
     }
 
-    /// Frame `id`: one control period (except before the first frame), then both views rendered.
+    /// Frame `id` (receding execution): one control period (except before the first frame), then
+    /// both views rendered.
     pub fn frame(
         &mut self,
         id: u64,
@@ -79,11 +95,20 @@ impl SimSource {
         t_capture_ns: u64,
         payload: &mut [u8],
     ) -> Result<FrameHeader> {
-        self.advance(due)?;
-        let h = self.env.frame_header(id, t_capture_ns);
+        if !std::mem::take(&mut self.first_frame) {
+            self.period(due)?;
+        }
+        Ok(self.observe(id, t_capture_ns, payload))
+    }
+
+    /// Frame `id` of the current state, both views rendered, without stepping.
+    pub fn observe(&mut self, id: u64, t_capture_ns: u64, payload: &mut [u8]) -> FrameHeader {
+        let mut h = self.env.frame_header(id, t_capture_ns);
+        h.episode_frame = self.episode_frame;
+        self.episode_frame += 1;
         let views = self.env.render();
         self.env.write_payload(&h, &views, payload);
-        Ok(h)
+        h
     }
 
     /// Keeps the chunk if it is newer than the one held; `false` if it does not fit the simulator.
@@ -108,11 +133,9 @@ impl SimSource {
         true
     }
 
-    /// One control period: the newest chunk's due step, or hold the current pose.
-    fn advance(&mut self, due: Due) -> Result<()> {
-        if std::mem::take(&mut self.first_frame) {
-            return Ok(());
-        }
+    /// One control period: the newest chunk's due step, or hold the current pose; an episode that
+    /// ends (solved or out of steps) is reset to the next seed. Returns whether it ended.
+    pub fn period(&mut self, due: Due) -> Result<bool> {
         let step = self.chunk.as_ref().and_then(|(h, v)| {
             due_step(h, due).map(|k| {
                 let d = h.action_dim as usize;
@@ -140,7 +163,8 @@ impl SimSource {
             }
         };
         self.env.step(&action)?;
-        if self.env.success() || self.env.timed_out() {
+        let ended = self.env.success() || self.env.timed_out();
+        if ended {
             self.episodes += 1;
             self.solved += u64::from(self.env.success());
             tracing::info!(
@@ -150,11 +174,31 @@ impl SimSource {
                 steps = self.env.steps,
                 "episode ended; resetting"
             );
+            self.outcomes.push(EpisodeOutcome {
+                seed: self.env.seed,
+                success: self.env.success(),
+                steps: self.env.steps,
+            });
             let next = self.env.seed + 1;
             self.env.reset(next);
             self.chunk = None;
+            self.episode_frame = 0;
         }
-        Ok(())
+        Ok(ended)
+    }
+
+    /// Episodes finished so far.
+    pub fn finished(&self) -> u64 {
+        self.outcomes.len() as u64
+    }
+
+    /// The finished episodes, and the one still running if it has taken a step.
+    pub fn episodes(&self) -> Episodes {
+        Episodes {
+            task: self.env.task.to_string(),
+            episodes: self.outcomes.clone(),
+            unfinished: (self.env.steps > 0).then_some(self.env.seed),
+        }
     }
 
     /// The end-of-run line.
@@ -191,5 +235,8 @@ mod tests {
         // One period after capture, the wall clock picks step 1 too.
         assert_eq!(due_step(&h, Due::WallNs(1_100_000_000)), Some(1));
         assert_eq!(due_step(&h, Due::WallNs(1_000_000_000 + 900_000_000)), None);
+        // Chunk execution on simulated time names the step itself.
+        assert_eq!(due_step(&h, Due::Step(0)), Some(0));
+        assert_eq!(due_step(&h, Due::Step(8)), None, "past the horizon");
     }
 }
