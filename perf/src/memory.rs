@@ -64,6 +64,8 @@ pub fn run(a: Args) -> Result<()> {
     );
     let run_dir = a.out.join("memory-run");
     let mut c = Config::embedded_default()?;
+    // The seeded presets, as RESULTS.md measured them.
+    c.with_random_weights();
     c.apply(&Overrides {
         mode: Some(Mode::Realtime),
         namespace: Some(r3dp_schemas::Namespace::unique("memory").to_string()),

@@ -187,6 +187,8 @@ pub fn run(a: Args) -> Result<()> {
     let mut runs: Vec<Run> = Vec::new();
     for (i, &(system, inline, mode, tau)) in plan.iter().enumerate() {
         let mut c = Config::embedded_default()?;
+        // The seeded presets, as RESULTS.md measured them.
+        c.with_random_weights();
         c.apply(&Overrides {
             mode: Some(mode),
             namespace: Some(r3dp_schemas::Namespace::unique(&format!("perf{i}")).to_string()),

@@ -170,7 +170,7 @@ pub struct EvalPolicyArgs {
     #[arg(long, default_value_t = 0)]
     threads: usize,
     /// Through the five services instead of in process: a pipeline config with a bundle (e.g.
-    /// configs/r3dp-pick-place.toml), run until `--episodes` have finished; the episodes' seeds are
+    /// configs/default.toml), run until `--episodes` have finished; the episodes' seeds are
     /// the config's `sim_seed` onwards. Prints the success rate next to the latency table.
     #[arg(long, conflicts_with_all = ["checkpoint", "task", "seed_start", "tau"])]
     live: Option<PathBuf>,

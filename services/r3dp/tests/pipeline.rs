@@ -529,10 +529,13 @@ fn a_bundle_that_does_not_fit_is_refused_by_check_and_by_the_services_alike() {
     let text = include_str!("../../../configs/default.toml")
         .replace("mode = \"realtime\"", "mode = \"naive\"")
         .replace(
-            "preset = \"cpu\"",
-            &format!("preset = \"cpu\"\nbundle = {BUNDLE:?}"),
-        )
-        .replace("execution = \"receding\"", "execution = \"chunk\"");
+            "bundle = \"../checkpoints/policy-r3dp-pick-place.safetensors\"",
+            &format!("bundle = {BUNDLE:?}"),
+        );
+    assert!(
+        text.contains(BUNDLE),
+        "the default config names the shipped bundle"
+    );
     let file = dir.join("misfit.toml");
     std::fs::write(&file, text).unwrap();
     let message = |stderr: &[u8]| -> String {

@@ -23,6 +23,8 @@ use std::time::Duration;
 
 /// The embedded default: the simulator camera in closed loop, CPU presets, τ = 8, 20 s.
 pub const DEFAULT_CONFIG: &str = include_str!("../../../../configs/default.toml");
+/// The folder [`DEFAULT_CONFIG`] was built from.
+const DEFAULT_CONFIG_DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs");
 
 /// A config problem, located.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -236,14 +238,24 @@ impl Config {
         )
     }
 
-    /// The embedded default (`configs/default.toml`), its paths relative to the working directory.
+    /// The embedded default (`configs/default.toml`). Its file paths (the model bundle) resolve
+    /// against the folder that file was built from, so `r3dp up` loads the same checkpoints as
+    /// `r3dp up configs/default.toml`; the output folder stays relative to the working directory.
+    /// A binary moved off its source tree gets the bundle check's "does not exist" error.
     pub fn embedded_default() -> Result<Self, ConfigError> {
-        let cwd = std::env::current_dir().unwrap_or_else(|_| PathBuf::from("."));
-        parse(
-            "<embedded configs/default.toml>",
-            DEFAULT_CONFIG,
-            &Resolver::standard(&cwd),
-        )
+        Self::embedded_with(&Resolver::standard(Path::new(DEFAULT_CONFIG_DIR)))
+    }
+
+    fn embedded_with(resolver: &Resolver) -> Result<Self, ConfigError> {
+        parse("<embedded configs/default.toml>", DEFAULT_CONFIG, resolver)
+    }
+
+    /// Drops the model bundle: every network gets seeded random weights, and chunks are replanned
+    /// every period (`receding`) — the presets the benchmarks and tests measure.
+    pub fn with_random_weights(&mut self) -> &mut Self {
+        self.pipeline.models.bundle = None;
+        self.pipeline.execution = r3dp_settings::Execution::Receding;
+        self
     }
 
     /// `path`'s config, or the embedded default.
@@ -373,6 +385,25 @@ id = "policy"
 path = "policy"
 inputs = ["fuser/fused"]
 "#;
+
+    /// The embedded default runs the shipped policy from any working directory (its bundle path
+    /// resolves against `configs/`); the benchmarks' presets drop it.
+    #[test]
+    fn the_embedded_default_names_the_shipped_bundle_from_any_directory() {
+        let dir = tempfile::tempdir().unwrap();
+        let r = Resolver {
+            base: PathBuf::from(DEFAULT_CONFIG_DIR),
+            ..resolver(dir.path())
+        };
+        let mut c = Config::embedded_with(&r).unwrap();
+        let b = c.pipeline.models.bundle.clone().expect("a bundle");
+        assert!(b.is_absolute() && b.is_file(), "{}", b.display());
+        assert!(b.ends_with("checkpoints/policy-r3dp-pick-place.safetensors"));
+        assert_eq!(c.pipeline.execution, r3dp_settings::Execution::Chunk);
+        c.with_random_weights();
+        assert_eq!(c.pipeline.models.bundle, None);
+        assert_eq!(c.pipeline.execution, r3dp_settings::Execution::Receding);
+    }
 
     #[test]
     fn a_good_config_starts_readers_before_writers_and_the_camera_last() {
