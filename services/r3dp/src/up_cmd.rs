@@ -92,18 +92,7 @@ pub fn up(a: UpArgs) -> Result<i32> {
         }
         None => Supervisor::new(config.clone()).run()?,
     };
-    println!("{}", r3dp_supervisor::report(&config, &run)?);
-    Ok(match run.outcome {
-        Outcome::Completed => 0,
-        Outcome::Interrupted => {
-            println!("stopped by signal");
-            0
-        }
-        Outcome::Failed(why) => {
-            eprintln!("error: pipeline shut down: {why}");
-            1
-        }
-    })
+    finish(&config, &run)
 }
 
 /// `r3dp eval policy --live CONFIG --episodes N`: the config's bundle in closed loop through the
@@ -194,8 +183,13 @@ pub fn eval_live(
         seeds.end - 1
     );
     let run = Supervisor::new(config.clone()).run_until(|s| s.camera_finished)?;
-    println!("{}", r3dp_supervisor::report(&config, &run)?);
-    Ok(match run.outcome {
+    finish(&config, &run)
+}
+
+/// Prints the end-of-run report; the exit code of the run's outcome.
+fn finish(config: &Config, run: &r3dp_supervisor::RunReport) -> Result<i32> {
+    println!("{}", r3dp_supervisor::report(config, run)?);
+    Ok(match &run.outcome {
         Outcome::Completed => 0,
         Outcome::Interrupted => {
             println!("stopped by signal");

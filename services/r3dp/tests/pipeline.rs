@@ -273,6 +273,17 @@ impl Taps {
     }
 }
 
+/// The camera's frames as the test sees them (lossless: the camera waits for it too, so pass
+/// `--wait-subscribers 4`).
+fn frames_tap(tp: &Transport) -> Subscriber<r3dp_schemas::FrameHeader> {
+    tp.subscriber(
+        Stream::Frames,
+        ReadMode::Queue,
+        PortOptions::default().delivery(Delivery::Lossless { depth: 4 }),
+    )
+    .unwrap()
+}
+
 fn run_lockstep(tag: &str, frames: u64, tau: u64) -> Seen {
     let ns = Namespace::unique(tag);
     let out = std::env::temp_dir().join(format!("r3dp-pipeline-{ns}"));
@@ -452,13 +463,7 @@ fn the_trained_bundle_executes_chunks_and_restarts_key_frames_at_every_episode()
     ];
     let mut p = Pipeline::start_all(&ns, "lockstep", tau, &out, &common, &[]);
     let tp = Transport::new(&ns, "test-taps").unwrap();
-    let mut frames_in = tp
-        .subscriber::<r3dp_schemas::FrameHeader>(
-            Stream::Frames,
-            ReadMode::Queue,
-            PortOptions::default().delivery(Delivery::Lossless { depth: 4 }),
-        )
-        .unwrap();
+    let mut frames_in = frames_tap(&tp);
     let mut taps = Taps::open(&tp);
     let n = frames.to_string();
     let mut cam_args = common.to_vec();
@@ -581,13 +586,7 @@ fn replaying_a_recording_publishes_its_frames_bit_exact() {
     let tau = 4;
     let mut p = Pipeline::start(&ns, "lockstep", tau, &out);
     let tp = Transport::new(&ns, "test-taps").unwrap();
-    let mut frames_in = tp
-        .subscriber::<r3dp_schemas::FrameHeader>(
-            Stream::Frames,
-            ReadMode::Queue,
-            PortOptions::default().delivery(Delivery::Lossless { depth: 4 }),
-        )
-        .unwrap();
+    let mut frames_in = frames_tap(&tp);
     let mut taps = Taps::open(&tp);
     p.start_camera_with(
         &ns,
