@@ -41,6 +41,12 @@ pub fn is_key(p: &Pipeline, h: &FrameHeader) -> bool {
 
 /// The frame's pixels as planar RGB8 `[V, 3, H, W]` (what the trained 2-D branch downsamples).
 pub fn rgb_planar(h: &FrameHeader, payload: &[u8]) -> Result<Vec<u8>> {
+    Ok(planar(h, payload)?.into_owned())
+}
+
+/// The frame's pixels planar: borrowed from shared memory when they already are, made planar
+/// otherwise.
+fn planar<'a>(h: &FrameHeader, payload: &'a [u8]) -> Result<std::borrow::Cow<'a, [u8]>> {
     let (v, hh, ww) = (h.num_views as usize, h.height as usize, h.width as usize);
     ensure!(
         payload.len() >= h.pixel_bytes(),
@@ -51,7 +57,7 @@ pub fn rgb_planar(h: &FrameHeader, payload: &[u8]) -> Result<Vec<u8>> {
     );
     let px = &payload[..h.pixel_bytes()];
     Ok(match PixelFormat::from_u32(h.pixel_format) {
-        Some(PixelFormat::Rgb8Planar) => px.to_vec(),
+        Some(PixelFormat::Rgb8Planar) => std::borrow::Cow::Borrowed(px),
         Some(PixelFormat::Rgb8) => {
             let mut out = vec![0u8; px.len()];
             for view in 0..v {
@@ -61,7 +67,7 @@ pub fn rgb_planar(h: &FrameHeader, payload: &[u8]) -> Result<Vec<u8>> {
                     }
                 }
             }
-            out
+            std::borrow::Cow::Owned(out)
         }
         None => bail!(
             "frame {}: unknown pixel format {}",
@@ -75,9 +81,9 @@ pub fn rgb_planar(h: &FrameHeader, payload: &[u8]) -> Result<Vec<u8>> {
 /// unavoidable: candle owns its tensors.
 pub fn images(h: &FrameHeader, payload: &[u8]) -> Result<Tensor> {
     let (v, hh, ww) = (h.num_views as usize, h.height as usize, h.width as usize);
-    let planar: Vec<f32> = rgb_planar(h, payload)?
-        .into_iter()
-        .map(|b| f32::from(b) / 255.0)
+    let planar: Vec<f32> = planar(h, payload)?
+        .iter()
+        .map(|&b| f32::from(b) / 255.0)
         .collect();
     Ok(Tensor::from_vec(planar, (v, 3, hh, ww), &Device::Cpu)?)
 }

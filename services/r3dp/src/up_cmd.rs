@@ -49,16 +49,8 @@ pub fn up(a: UpArgs) -> Result<i32> {
         out: a.out,
         ..Overrides::default()
     };
-    let config = Config::load_or_default(a.config.as_deref()).and_then(|mut c| {
-        c.apply(&overrides)?;
-        Ok(c)
-    });
-    let mut config = match config {
-        Ok(c) => c,
-        Err(e) => {
-            eprintln!("error: {e}");
-            return Ok(USAGE);
-        }
+    let Some(mut config) = load(a.config.as_deref(), &overrides) else {
+        return Ok(USAGE);
     };
     if let Err(e) = check_bundle(&config) {
         eprintln!("error: {e}");
@@ -104,21 +96,14 @@ pub fn eval_live(
     mode: Option<r3dp_settings::Mode>,
     out: Option<PathBuf>,
 ) -> Result<i32> {
-    let config = Config::load(file).and_then(|mut c| {
-        c.apply(&Overrides {
-            mode,
-            out,
-            duration: Some(0.0),
-            ..Overrides::default()
-        })?;
-        Ok(c)
-    });
-    let mut config = match config {
-        Ok(c) => c,
-        Err(e) => {
-            eprintln!("error: {e}");
-            return Ok(USAGE);
-        }
+    let overrides = Overrides {
+        mode,
+        out,
+        duration: Some(0.0),
+        ..Overrides::default()
+    };
+    let Some(mut config) = load(Some(file), &overrides) else {
+        return Ok(USAGE);
     };
     let p = config.pipeline.clone();
     let bundle = match r3dp_pipeline::bundle::check(&p) {
@@ -184,6 +169,20 @@ pub fn eval_live(
     );
     let run = Supervisor::new(config.clone()).run_until(|s| s.camera_finished)?;
     finish(&config, &run)
+}
+
+/// The config (or the embedded default) with `overrides` applied; `None` after printing why not.
+fn load(file: Option<&std::path::Path>, overrides: &Overrides) -> Option<Config> {
+    match Config::load_or_default(file).and_then(|mut c| {
+        c.apply(overrides)?;
+        Ok(c)
+    }) {
+        Ok(c) => Some(c),
+        Err(e) => {
+            eprintln!("error: {e}");
+            None
+        }
+    }
 }
 
 /// Prints the end-of-run report; the exit code of the run's outcome.
