@@ -61,7 +61,9 @@ impl ActionChunkHeader {
 
     /// Due time of step `k`, CLOCK_MONOTONIC ns.
     pub fn step_time_ns(&self, k: u32) -> u64 {
-        self.t_obs_ns + u64::from(k) * self.dt_ns
+        // Saturating: the fields come from another process.
+        self.t_obs_ns
+            .saturating_add(u64::from(k).saturating_mul(self.dt_ns))
     }
 }
 

@@ -11,6 +11,29 @@ const MAX_SIDE: u32 = 8192;
 /// Largest accepted proprioception vector.
 const MAX_PROPRIO: u32 = 1024;
 
+/// The environment variable a supervisor sets for every service it starts: how many times it has
+/// started that node before (`0` on the first start). A camera started by hand without it counts as
+/// a first start.
+pub const GENERATION_ENV: &str = "R3DP_GENERATION";
+
+/// Frame ids of one camera start (a *generation*) occupy their own block of 2³² ids: the camera's
+/// `n`-th start numbers its frames from `n · 2³²`. Every stage keys state on frame ids (the fast
+/// encoder's key frame, the fuser's pending frames, the camera's chunks, the recorder and replay
+/// checks), and a restarted camera that counted from 0 again would look like old frames to all of
+/// them; with generations a restart is a jump forward. The low 32 bits count frames within the
+/// start (13 years at 10 Hz).
+pub const GENERATION_FRAMES: u64 = 1 << 32;
+
+/// The first frame id of the camera's `generation`-th start (0: the first start).
+pub fn first_frame_id(generation: u32) -> u64 {
+    u64::from(generation) * GENERATION_FRAMES
+}
+
+/// The camera start that numbered `frame_id`.
+pub fn frame_generation(frame_id: u64) -> u32 {
+    (frame_id / GENERATION_FRAMES) as u32
+}
+
 /// How the pixels of one view are laid out in the payload.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 #[repr(u32)]
@@ -49,7 +72,8 @@ impl PixelFormat {
 pub struct FrameHeader {
     /// Transport bookkeeping.
     pub meta: crate::MsgMeta,
-    /// Consecutive frame id from the camera, starting at 0.
+    /// Consecutive frame id from the camera, starting at [`first_frame_id`] of its start (0 on a
+    /// first start), so ids never go backwards when a supervisor restarts the camera.
     pub frame_id: u64,
     /// CLOCK_MONOTONIC capture time, ns.
     pub t_capture_ns: u64,
@@ -113,6 +137,28 @@ impl FrameHeader {
             "proprio_len",
             self.proprio_len.into(),
             "expected at most 1024",
+        )?;
+        // PRoPE turns a NaN or infinite camera into NaN features for every token: refuse it here.
+        let views = self.num_views as usize;
+        check_field(
+            self.intrinsics[..views]
+                .iter()
+                .flatten()
+                .all(|x| x.is_finite()),
+            H,
+            "intrinsics",
+            first_non_finite(&self.intrinsics[..views]),
+            "view at this index has a NaN or infinite entry; expected finite K",
+        )?;
+        check_field(
+            self.extrinsics[..views]
+                .iter()
+                .flatten()
+                .all(|x| x.is_finite()),
+            H,
+            "extrinsics",
+            first_non_finite(&self.extrinsics[..views]),
+            "view at this index has a NaN or infinite entry; expected finite T_cw",
         )
     }
 
@@ -147,6 +193,14 @@ impl FrameHeader {
         let t = &self.extrinsics[v];
         core::array::from_fn(|r| [t[4 * r], t[4 * r + 1], t[4 * r + 2], t[4 * r + 3]])
     }
+}
+
+/// Index of the first view with a non-finite entry (0 if none).
+fn first_non_finite<const N: usize>(views: &[[f64; N]]) -> u64 {
+    views
+        .iter()
+        .position(|m| m.iter().any(|x| !x.is_finite()))
+        .unwrap_or(0) as u64
 }
 
 #[cfg(test)]
@@ -201,6 +255,21 @@ mod tests {
         let e = h.validate().unwrap_err().to_string();
         assert!(e.contains("FrameHeader.num_views = 5"), "{e}");
         let mut h = two_view_header();
+        h.extrinsics[1][3] = f64::NAN;
+        let e = h.validate().unwrap_err().to_string();
+        assert!(e.contains("FrameHeader.extrinsics = 1"), "{e}");
+        // Views past num_views are not read, whatever they hold.
+        let mut h = two_view_header();
+        h.intrinsics[3][0] = f64::INFINITY;
+        assert!(h.validate().is_ok());
+        h.intrinsics[0][8] = f64::NEG_INFINITY;
+        assert!(
+            h.validate()
+                .unwrap_err()
+                .to_string()
+                .contains("intrinsics = 0")
+        );
+        let mut h = two_view_header();
         h.pixel_format = 9;
         assert!(
             h.validate()
@@ -221,6 +290,21 @@ mod tests {
         assert!(
             matches!(e, SchemaError::PayloadSize { expected, actual, .. } if expected == need && actual == need - 1)
         );
+    }
+
+    #[test]
+    fn a_restarted_camera_numbers_its_frames_after_every_earlier_start() {
+        assert_eq!(first_frame_id(0), 0);
+        // Frame 10⁹ of a long first start still precedes the second start's first frame.
+        let long_first = first_frame_id(0) + 1_000_000_000;
+        assert!(first_frame_id(1) > long_first);
+        assert_eq!(frame_generation(long_first), 0);
+        assert_eq!(frame_generation(first_frame_id(1)), 1);
+        assert_eq!(frame_generation(first_frame_id(7) + 5), 7);
+        assert_eq!(frame_generation(first_frame_id(u32::MAX) + 5), u32::MAX);
+        // Within a start, the low bits are the frame count (what the synthetic source's
+        // `episode_frame` is).
+        assert_eq!((first_frame_id(3) + 17) as u32, 17);
     }
 
     #[test]

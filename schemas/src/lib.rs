@@ -36,7 +36,10 @@ pub mod streams;
 mod tensor;
 
 pub use action::ActionChunkHeader;
-pub use frame::{FrameHeader, MAX_VIEWS, PixelFormat};
+pub use frame::{
+    FrameHeader, GENERATION_ENV, GENERATION_FRAMES, MAX_VIEWS, PixelFormat, first_frame_id,
+    frame_generation,
+};
 pub use streams::{Delivery, MAX_NAMESPACE_LEN, Namespace, Stream};
 pub use tensor::{
     DType, MAX_RANK, MAX_STAGES, MAX_TAPS, NO_FRAME, Stage, TensorHeader, TensorKind,

@@ -11,6 +11,9 @@ pub const MAX_TAPS: usize = 8;
 pub const MAX_STAGES: usize = 8;
 /// Frame id meaning "none" (e.g. no key frame yet).
 pub const NO_FRAME: u64 = u64::MAX;
+/// Largest payload a tensor header may describe (the largest real one, an S3DF of four taps at
+/// 224 × 126, is about 10 MB).
+const MAX_TENSOR_BYTES: u64 = 1 << 30;
 
 /// Element type of a tensor payload.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -234,12 +237,30 @@ impl TensorHeader {
             "num_taps",
             self.num_taps.into(),
             "expected at most 8",
+        )?;
+        // Six u32 dimensions can multiply past usize: a wrapped product would describe a small
+        // payload for a huge shape.
+        let bytes = self
+            .dims()
+            .iter()
+            .try_fold(self.elem_bytes() as u64, |n, &d| {
+                n.checked_mul(u64::from(d))
+            });
+        check_field(
+            bytes.is_some_and(|b| b <= MAX_TENSOR_BYTES),
+            H,
+            "shape",
+            bytes.unwrap_or(u64::MAX),
+            "describes this many bytes; expected at most 1 GiB",
         )
     }
 
+    fn elem_bytes(&self) -> usize {
+        DType::from_u32(self.dtype).map_or(0, DType::size)
+    }
+
     fn described_payload_bytes(&self) -> usize {
-        let elem = DType::from_u32(self.dtype).map_or(0, DType::size);
-        self.numel() * elem
+        self.numel() * self.elem_bytes()
     }
 }
 
@@ -263,6 +284,27 @@ mod tests {
         assert_eq!(offset_of!(TensorHeader, num_taps), 132);
         assert_eq!(offset_of!(TensorHeader, shape), 136);
         assert_eq!(offset_of!(TensorHeader, taps), 160);
+    }
+
+    #[test]
+    fn a_shape_whose_size_overflows_or_exceeds_a_gibibyte_is_refused() {
+        let mut h = TensorHeader {
+            kind: TensorKind::R3df as u32,
+            dtype: DType::F32 as u32,
+            ..Default::default()
+        };
+        // 2^32^6 elements would wrap usize to a small byte count.
+        h.rank = MAX_RANK as u32;
+        h.shape = [u32::MAX; MAX_RANK];
+        let e = h.validate().unwrap_err().to_string();
+        assert!(
+            e.contains("TensorHeader.shape") && e.contains("1 GiB"),
+            "{e}"
+        );
+        h.set_shape(&[2, 1 << 14, 1 << 14]); // 2 GiB of f32
+        assert!(h.validate().is_err());
+        h.set_shape(&[1 << 14, 1 << 14]); // 1 GiB: the limit itself
+        assert!(h.validate().is_ok());
     }
 
     #[test]

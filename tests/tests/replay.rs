@@ -1,5 +1,5 @@
-//! Replay-driven regression tests: the golden sessions under `tests/data/golden` replay bit-exact
-//! through the real pipeline; a changed τ or weight seed is caught with the first divergent stage and
+//! Replay-driven regression tests: the golden sessions under `tests/data/golden` replay through the
+//! real pipeline (bit-exact on the CPU that recorded them, within float noise on any other); a changed τ or weight seed is caught with the first divergent stage and
 //! frame; bad session files are clear errors; `--bless` rewrites a golden only when asked.
 //!
 //! Binaries are looked up in `target/release/` (run with `cargo test --release --workspace`).
@@ -49,11 +49,27 @@ fn text(o: &Output) -> String {
     )
 }
 
+/// What a golden may differ by on another CPU than the one that recorded it: the matrix kernels
+/// (AVX-512 or AVX2, chosen at run time) sum in another order. Measured: max |Δ| 1.5e-6 (S3DF),
+/// 2.9e-6 (actions) between the Xeon that recorded the goldens and an AMD EPYC; a changed weight
+/// seed moves the R3DF by 3. Recording and replay on one machine stay bit-exact
+/// (`a_fresh_recording_with_full_tensors_replays_bit_exact`).
+const ACROSS_CPUS: &[&str] = &[
+    "--tolerance",
+    "s3df=1e-4,0.99999",
+    "--tolerance",
+    "r3df=1e-4,0.99999",
+    "--tolerance",
+    "fused=1e-4,0.99999",
+    "--tolerance",
+    "actions=1e-4,0.99999",
+];
+
 #[test]
-fn golden_sessions_replay_bit_exact() {
+fn golden_sessions_replay_within_float_noise_on_any_cpu() {
     let _one = r3dp_tests::one_pipeline();
     for g in goldens() {
-        let o = replay(&g, &[]);
+        let o = replay(&g, ACROSS_CPUS);
         assert!(o.status.success(), "{}: {}", g.display(), text(&o));
         assert!(
             String::from_utf8_lossy(&o.stdout).contains("identical"),
@@ -67,7 +83,9 @@ fn golden_sessions_replay_bit_exact() {
 fn a_changed_tau_or_weight_seed_fails_naming_the_first_divergent_stage_and_frame() {
     let _one = r3dp_tests::one_pipeline();
     let g = &goldens()[0];
-    let o = replay(g, &["--tau", "4"]);
+    let mut args = vec!["--tau", "4"];
+    args.extend_from_slice(ACROSS_CPUS);
+    let o = replay(g, &args);
     assert_eq!(o.status.code(), Some(1), "{}", text(&o));
     assert!(
         String::from_utf8_lossy(&o.stdout).contains(

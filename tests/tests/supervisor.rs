@@ -151,6 +151,46 @@ fn past_max_restarts_the_supervisor_stops_everything_and_says_why() {
     assert_eq!(row(&r.stdout, "fuser").0, 2);
 }
 
+/// A crashed camera comes back numbering its frames after its last start's (the supervisor passes
+/// the start count, `R3DP_GENERATION`), so the fast encoder sees each restart as new frames — and
+/// rebases on them — instead of old ids (#19).
+#[test]
+fn a_restarted_camera_continues_its_frame_ids_past_the_last_start() {
+    let _one = r3dp_tests::one_pipeline();
+    let dir = tempfile::tempdir().unwrap();
+    let ns = Namespace::unique("sup-camera");
+    let out = dir.path().join("out");
+    let text = config(
+        &ns,
+        &out,
+        9.0,
+        &[
+            ("camera", "args = [\"--fault-crash-after\", \"20\"]"),
+            ("camera", "restart_delay = 0.2\nmax_restarts = 20"),
+        ],
+    );
+    let r = up(&text, dir.path());
+    r.expect_code(0);
+    let (restarts, _) = row(&r.stdout, "camera");
+    assert!(restarts >= 1, "camera never restarted:\n{}", r.stdout);
+    let log = std::fs::read_to_string(out.join("fast-encoder").join("fast-encoder.log")).unwrap();
+    let line = log
+        .lines()
+        .find(|l| l.contains("camera restarts"))
+        .unwrap_or_else(|| panic!("no end-of-run line in the fast encoder's log:\n{log}"));
+    let seen: u64 = line
+        .split("camera restarts")
+        .next()
+        .and_then(|h| h.split_whitespace().last())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no count in {line:?}"));
+    // The last restart may come too late for its frames to reach the fast encoder.
+    assert!(
+        (1..=restarts).contains(&seen),
+        "{restarts} camera restarts, the fast encoder saw {seen}: {line}"
+    );
+}
+
 #[test]
 fn a_hung_service_is_killed_and_restarted_after_health_check_timeout() {
     let _one = r3dp_tests::one_pipeline();

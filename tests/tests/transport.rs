@@ -419,3 +419,78 @@ fn a_publishers_data_segment_reserves_its_worst_case_chunks_and_no_more() {
         "data segment of {reserved} bytes for 1 MiB chunks"
     );
 }
+
+/// Everything a pipeline leaves on disk and in `/dev/shm` belongs to its user alone (#19): shared
+/// memory (frames, features, chunks and their management), event sockets and files `0600` or
+/// `0400`, the node counter made `0600`, folders writable by no one else.
+#[test]
+fn a_pipelines_shared_memory_sockets_and_files_are_owner_only() {
+    use std::os::unix::fs::{FileTypeExt, MetadataExt};
+    if r3dp_transport::access::SHARED_ACCESS {
+        eprintln!("the shared-access build opens everything to every user: nothing to check");
+        return;
+    }
+    let ns = Namespace::unique("access");
+    let tp = Transport::new(&ns, "owner").unwrap();
+    let mut publisher = tp
+        .publisher::<FrameHeader>(Stream::Frames, PortOptions::new(4096))
+        .unwrap();
+    let _sub = frame_subscriber(&tp, Stream::Frames.realtime_delivery(), ReadMode::Latest);
+    let mut loan = publisher.loan(16).unwrap();
+    *loan.header_mut() = pattern::frame_header(0, 1, 2, 2, 0);
+    loan.send().unwrap();
+    let prefix = Transport::shm_prefix(&ns);
+    let mut files: Vec<std::path::PathBuf> = std::fs::read_dir("/dev/shm")
+        .unwrap()
+        .flatten()
+        .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix))
+        .map(|e| e.path())
+        .collect();
+    let mut dirs = vec![Transport::runtime_dir(&ns)];
+    while let Some(d) = dirs.pop() {
+        let m = std::fs::symlink_metadata(&d).unwrap();
+        assert_eq!(m.mode() & 0o022, 0, "{} mode {:o}", d.display(), m.mode());
+        for e in std::fs::read_dir(&d).unwrap().flatten() {
+            if e.file_type().unwrap().is_dir() {
+                dirs.push(e.path());
+            } else {
+                files.push(e.path());
+            }
+        }
+    }
+    let kinds = |f: &std::path::Path| std::fs::symlink_metadata(f).unwrap().file_type();
+    assert!(
+        files.iter().any(|f| f.to_string_lossy().ends_with(".data")),
+        "no shared-memory data segment among {files:?}"
+    );
+    assert!(
+        files.iter().any(|f| kinds(f).is_socket()),
+        "no event socket among {files:?}"
+    );
+    assert!(
+        files
+            .iter()
+            .any(|f| f.to_string_lossy().ends_with(".global_mgmt")),
+        "no node counter among {files:?}"
+    );
+    for f in &files {
+        let m = std::fs::symlink_metadata(f).unwrap();
+        assert_eq!(
+            m.mode() & 0o077,
+            0,
+            "{} is mode {:o}: group or others can reach it",
+            f.display(),
+            m.mode() & 0o777
+        );
+    }
+    // The runtime folder above the namespace's is private too (unless it is a sticky shared one
+    // such as R3DP_RUNTIME_DIR=/tmp, where only the namespace's own folder must be).
+    let base = Transport::runtime_dir(&ns).parent().unwrap().to_owned();
+    let m = std::fs::metadata(&base).unwrap();
+    assert!(
+        m.mode() & 0o1000 != 0 || m.mode() & 0o022 == 0,
+        "{} mode {:o}",
+        base.display(),
+        m.mode()
+    );
+}

@@ -88,21 +88,44 @@ pub fn images(h: &FrameHeader, payload: &[u8]) -> Result<Tensor> {
     Ok(Tensor::from_vec(planar, (v, 3, hh, ww), &Device::Cpu)?)
 }
 
-/// The frame's proprioception (little-endian f32 after the pixels).
-pub fn proprio(h: &FrameHeader, payload: &[u8]) -> Vec<f32> {
+/// The frame's proprioception (little-endian f32 after the pixels); a NaN or infinite value is an
+/// error (it would make every action of the chunk NaN).
+pub fn proprio(h: &FrameHeader, payload: &[u8]) -> Result<Vec<f32>> {
     let off = h.proprio_offset();
-    payload[off..off + 4 * h.proprio_len as usize]
+    let end = off + 4 * h.proprio_len as usize;
+    let Some(bytes) = payload.get(off..end) else {
+        bail!(
+            "frame {}: payload of {} bytes, its proprio ends at byte {end}",
+            h.frame_id,
+            payload.len()
+        );
+    };
+    let v: Vec<f32> = bytes
         .chunks_exact(4)
         .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-        .collect()
+        .collect();
+    if let Some(j) = v.iter().position(|x| !x.is_finite()) {
+        bail!(
+            "frame {}: proprio value {j} is {}; expected finite values",
+            h.frame_id,
+            v[j]
+        );
+    }
+    Ok(v)
 }
 
-/// Each view's camera (`K`, `T_cw`) for PRoPE.
-pub fn cameras(h: &FrameHeader) -> Vec<Camera> {
+/// Each view's camera (`K`, `T_cw`) for PRoPE, or why PRoPE cannot use one (a bad camera is that
+/// frame's error, not the fuser's).
+pub fn cameras(h: &FrameHeader) -> Result<Vec<Camera>> {
     (0..h.num_views as usize)
-        .map(|v| Camera {
-            k: h.k(v),
-            t_cw: h.t_cw(v),
+        .map(|v| {
+            let c = Camera {
+                k: h.k(v),
+                t_cw: h.t_cw(v),
+            };
+            c.check(h.width as usize, h.height as usize)
+                .map_err(|e| anyhow::anyhow!("frame {}: view {v}: {e}", h.frame_id))?;
+            Ok(c)
         })
         .collect()
 }
@@ -155,9 +178,19 @@ mod tests {
     #[test]
     fn proprio_cameras_and_checks() {
         let (h, payload) = frame(PixelFormat::Rgb8Planar);
-        assert_eq!(proprio(&h, &payload), [1.5, -2.0]);
-        let cams = cameras(&h);
+        assert_eq!(proprio(&h, &payload).unwrap(), [1.5, -2.0]);
+        let mut nan = payload.clone();
+        let off = h.proprio_offset();
+        nan[off + 4..off + 8].copy_from_slice(&f32::NAN.to_le_bytes());
+        let e = proprio(&h, &nan).unwrap_err().to_string();
+        assert!(e.contains("proprio value 1 is NaN"), "{e}");
+        assert!(proprio(&h, &payload[..off + 4]).is_err());
+        let cams = cameras(&h).unwrap();
         assert_eq!(cams.len(), 2);
+        let mut far = h;
+        far.intrinsics[1][0] = 1e-300; // fx: P⁻¹ overflows f32
+        let e = cameras(&far).unwrap_err().to_string();
+        assert!(e.contains("frame 7: view 1"), "{e}");
         assert_eq!(cams[1].k, h.k(1));
         let p = Pipeline {
             views: 2,

@@ -35,8 +35,23 @@ pub struct Service {
     pub bundle: Option<Bundle>,
     /// The node's output folder.
     pub out: PathBuf,
+    /// How many times the supervisor started this node before ([`r3dp_schemas::GENERATION_ENV`];
+    /// 0 without a supervisor). The camera numbers its frames from it.
+    pub generation: u32,
     pub fault_crash_after: Option<u64>,
     pub fault_hang_after: Option<u64>,
+}
+
+/// The start count the supervisor set ([`r3dp_schemas::GENERATION_ENV`]); 0 when unset.
+fn generation() -> Result<u32> {
+    let name = r3dp_schemas::GENERATION_ENV;
+    match std::env::var(name) {
+        Ok(v) => v.trim().parse().map_err(|_| {
+            anyhow::anyhow!("{name}={v:?}: expected how many times the supervisor started this node before (0 or more)")
+        }),
+        Err(std::env::VarError::NotPresent) => Ok(0),
+        Err(e) => anyhow::bail!("{name}: {e}"),
+    }
 }
 
 impl ServiceArgs {
@@ -67,6 +82,7 @@ impl ServiceArgs {
             out: settings.node_out(&node),
             settings,
             bundle,
+            generation: generation()?,
             fault_crash_after: self.fault_crash_after,
             fault_hang_after: self.fault_hang_after,
         })

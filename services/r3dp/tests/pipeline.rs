@@ -525,6 +525,80 @@ fn the_trained_bundle_executes_chunks_and_restarts_key_frames_at_every_episode()
     );
 }
 
+/// Realtime, as the default demo runs: the fast encoder waits at every episode's first frame for an
+/// S3DF of that episode — the slow encoder's key frame is that very frame — so no R3DF of an episode
+/// derives from the previous episode's feature (#18).
+#[test]
+fn in_realtime_every_episode_starts_from_the_s3df_of_its_first_frame() {
+    let _one = one_pipeline();
+    let tau = 8u64;
+    let ns = Namespace::unique("rtepisodes");
+    let out = std::env::temp_dir().join(format!("r3dp-pipeline-{ns}"));
+    let common = [
+        "--bundle",
+        BUNDLE,
+        "--execution",
+        "chunk",
+        "--source",
+        "sim",
+        "--task",
+        "pick-place",
+        "--sim-seed",
+        "100000",
+    ];
+    let mut p = Pipeline::start_all(&ns, "realtime", tau, &out, &common, &[]);
+    let tp = Transport::new(&ns, "test-taps").unwrap();
+    let mut frames_in: Subscriber<r3dp_schemas::FrameHeader> = tp
+        .subscriber(
+            Stream::Frames,
+            ReadMode::Queue,
+            PortOptions::default().delivery(Stream::Frames.realtime_delivery()),
+        )
+        .unwrap();
+    let mut taps = Taps::open_with(&tp, None);
+    let mut cam_args = common.to_vec();
+    cam_args.extend(["--episodes", "2", "--wait-subscribers", "4"]);
+    p.start_camera_with(&ns, "realtime", tau, &out, &cam_args);
+    let mut starts = Vec::new();
+    let mut seen = Seen::default();
+    let deadline = Instant::now() + Duration::from_secs(300);
+    let mut cam = p.camera.take().unwrap();
+    while Instant::now() < deadline {
+        while let Some(s) = frames_in.try_next().unwrap() {
+            if s.header().episode_frame == 0 {
+                starts.push(s.header().frame_id);
+            }
+        }
+        taps.drain(&mut seen);
+        if cam.wait_timeout(Duration::from_millis(5)).is_some() {
+            break;
+        }
+    }
+    std::thread::sleep(Duration::from_millis(500));
+    taps.drain(&mut seen);
+    let camera = cam.rest_of_stdout();
+    // The camera has exited (and been reaped): stop the others.
+    let stdout = p.stop();
+    let _ = std::fs::remove_dir_all(&out);
+    assert!(
+        starts.len() >= 2,
+        "episode starts seen: {starts:?}\n{camera}"
+    );
+    for id in &starts {
+        let keys = seen
+            .r3df_key
+            .get(id)
+            .unwrap_or_else(|| panic!("no R3DF of episode start {id} (starts {starts:?})"));
+        assert_eq!(keys, &vec![*id], "episode start {id}: its R3DF's key frame");
+    }
+    assert_eq!(
+        count_before(&stdout["fast-encoder"], "episode starts without an S3DF"),
+        0,
+        "{}",
+        stdout["fast-encoder"]
+    );
+}
+
 /// A bundle that does not fit the config is refused by `r3dp check` and by a service at start-up
 /// with the same `key: message`, before anything runs.
 #[test]
@@ -794,6 +868,73 @@ fn fast_path_survives_the_slow_encoder_dying_and_rebases_after_its_restart() {
     );
     p.services.insert(0, ("slow-encoder", restarted));
     p.stop();
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+/// A camera restarted by the supervisor (`R3DP_GENERATION`, its start count) numbers its frames
+/// after every earlier start's, so the fast encoder rebases on the first S3DF of the new start
+/// instead of chaining on the old camera's key frame until the new ids pass it (#19).
+#[test]
+fn after_a_camera_restart_the_fast_encoder_rebases_on_the_new_starts_key_frames() {
+    let _one = one_pipeline();
+    let tau = 4;
+    let ns = Namespace::unique("camrestart");
+    let out = std::env::temp_dir().join(format!("r3dp-pipeline-{ns}"));
+    let mut p = Pipeline::start(&ns, "realtime", tau, &out);
+    let tp = Transport::new(&ns, "test-taps").unwrap();
+    let mut taps = Taps::open_with(&tp, None);
+    p.start_camera(&ns, "realtime", tau, &out, 40);
+    let before = taps.collect_until(Duration::from_secs(60), |s| {
+        s.r3df_key.keys().any(|&id| id >= 30)
+    });
+    let status = p
+        .camera
+        .take()
+        .unwrap()
+        .wait_timeout(Duration::from_secs(60))
+        .expect("the first camera ends after its 40 frames");
+    assert!(status.success(), "first camera: {status:?}");
+    let old_key = before
+        .r3df_key
+        .values()
+        .filter_map(|k| (k[0] != u64::MAX).then_some(k[0]))
+        .max()
+        .expect("rebased during the first start");
+    // The second start, as the supervisor launches it.
+    let mut cmd = command("camera", &ns, "realtime", tau, &out, &["--frames", "40"]);
+    cmd.env(r3dp_schemas::GENERATION_ENV, "1");
+    let mut cam = ChildGuard::spawn(cmd);
+    cam.wait_for_line("ready", Duration::from_secs(120));
+    p.camera = Some(cam);
+    let first = r3dp_schemas::first_frame_id(1);
+    let after = taps.collect_until(Duration::from_secs(60), |s| {
+        s.r3df_key.keys().any(|&id| id >= first + 30)
+    });
+    let new: Vec<(u64, u64)> = after
+        .r3df_key
+        .iter()
+        .filter(|(id, _)| **id >= first)
+        .map(|(&id, k)| (id, k[0]))
+        .collect();
+    assert!(
+        new.len() >= 10,
+        "R3DFs of the second start: {new:?} (ids restarted from 0?)"
+    );
+    // Every R3DF of the new start derives from one of its own key frames (the realtime fast
+    // encoder waits for it at the start's first frame), never from the old camera's. (Key frames
+    // are episode frames ≡ 0 mod τ; τ divides 2³², so their ids are too.)
+    assert!(
+        new.iter()
+            .all(|&(id, k)| k != u64::MAX && (first..=id).contains(&k) && k % tau == 0),
+        "old key frame {old_key}; second start's (frame, key): {new:?}"
+    );
+    let stdout = p.stop();
+    assert_eq!(
+        count_before(&stdout["fast-encoder"], "camera restarts"),
+        1,
+        "{}",
+        stdout["fast-encoder"]
+    );
     let _ = std::fs::remove_dir_all(&out);
 }
 

@@ -96,6 +96,8 @@ struct Service {
     failures: VecDeque<Instant>,
     restarts: u32,
     tail: Arc<Mutex<VecDeque<String>>>,
+    /// The threads copying the child's stdout and stderr into its log.
+    readers: Vec<std::thread::JoinHandle<()>>,
 }
 
 impl Service {
@@ -126,6 +128,8 @@ impl Service {
         let mut cmd = Command::new(&self.node.binary);
         cmd.args(&self.args)
             .envs(&self.node.env)
+            // Starts before this one: a restarted camera numbers its frames after the last start's.
+            .env(r3dp_schemas::GENERATION_ENV, self.generation.to_string())
             .stdin(Stdio::null())
             .stdout(Stdio::piped())
             .stderr(Stdio::piped());
@@ -163,7 +167,8 @@ impl Service {
             (Box::new(stderr), false),
         ] {
             let (tx, log, tail) = (tx.clone(), log.clone(), self.tail.clone());
-            std::thread::spawn(move || {
+            self.readers.retain(|h| !h.is_finished());
+            self.readers.push(std::thread::spawn(move || {
                 for line in BufReader::new(stream).lines() {
                     let Ok(text) = line else { break };
                     if let Ok(mut f) = log.lock() {
@@ -187,7 +192,7 @@ impl Service {
                         break;
                     }
                 }
-            });
+            }));
         }
         tracing::info!(node = %self.node.id, pid = child.id(), generation, "started");
         self.child = Some(child);
@@ -248,6 +253,7 @@ impl Supervisor {
                 failures: VecDeque::new(),
                 restarts: 0,
                 tail: Arc::new(Mutex::new(VecDeque::new())),
+                readers: Vec::new(),
             })
             .collect();
         Self {
@@ -463,10 +469,10 @@ impl Supervisor {
                 s.last_lines()
             ));
         }
-        let delay = n
-            .restart_delay
-            .mul_f64(2f64.powi(count as i32 - 1))
-            .min(n.max_restart_delay);
+        // Doubling, in f64 and capped before it becomes a Duration (`mul_f64` panics on overflow
+        // after enough failures).
+        let doubled = n.restart_delay.as_secs_f64() * 2f64.powi((count as i32).saturating_sub(1));
+        let delay = Duration::from_secs_f64(doubled.min(n.max_restart_delay.as_secs_f64()));
         tracing::warn!(
             node = %n.id,
             how,
@@ -495,6 +501,19 @@ impl Supervisor {
         }
         for s in &mut self.services {
             s.child = None;
+        }
+        // The readers copy the children's last lines (their end-of-run reports) into the logs: let
+        // them finish, a second at most (a reader is only stuck if something else holds the pipe).
+        let until = Instant::now() + Duration::from_secs(1);
+        for s in &mut self.services {
+            for h in s.readers.drain(..) {
+                while !h.is_finished() && Instant::now() < until {
+                    std::thread::sleep(Duration::from_millis(10));
+                }
+                if h.is_finished() {
+                    let _ = h.join();
+                }
+            }
         }
         // Resources of anything that had to be killed: a node in the namespace cleans up dead ones.
         if let Ok(ns) = r3dp_schemas::Namespace::new(&self.config.pipeline.namespace)

@@ -291,7 +291,15 @@ pub struct Session {
 
 impl Session {
     pub fn read(path: &Path) -> Result<Self, Error> {
-        let rec = Recording::read(path)?;
+        Self::from_recording(path, Recording::read(path)?)
+    }
+
+    /// A session file's bytes (`path` names it in errors).
+    pub fn parse(path: &Path, bytes: &[u8]) -> Result<Self, Error> {
+        Self::from_recording(path, Recording::parse(path, bytes)?)
+    }
+
+    fn from_recording(path: &Path, rec: Recording) -> Result<Self, Error> {
         let bad = |why: String| Error::NotASession {
             path: path.to_owned(),
             why,

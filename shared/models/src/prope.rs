@@ -90,7 +90,28 @@ impl Camera {
             t_inv[i][3] = -(0..3).map(|j| t[j][i] * t[j][3]).sum::<f64>();
         }
         t_inv[3][3] = 1.0;
-        Ok((matmul4(&lift_k, t), matmul4(&t_inv, &lift_k_inv)))
+        let (p, p_inv) = (matmul4(&lift_k, t), matmul4(&t_inv, &lift_k_inv));
+        // The matrices are used in f32: a camera far away or with a tiny focal length overflows.
+        if ![p, p_inv]
+            .iter()
+            .flatten()
+            .flatten()
+            .all(|&x| (x as f32).is_finite())
+        {
+            return Err(Error::Config {
+                model: "prope",
+                field: "camera",
+                value: format!("K {:?}, T_cw {:?}", self.k, self.t_cw),
+                expected: "a camera whose projective matrices fit f32".into(),
+            });
+        }
+        Ok((p, p_inv))
+    }
+
+    /// Whether PRoPE can use this camera for a `width × height` image: positive, finite focal
+    /// lengths and projective matrices that fit f32 (what [`Cameras::new`] checks per view).
+    pub fn check(&self, width: usize, height: usize) -> Result<()> {
+        self.projective(width as f64, height as f64).map(|_| ())
     }
 }
 

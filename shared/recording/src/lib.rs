@@ -466,8 +466,18 @@ fn decompress_chunk(
     }
     let out = match h.compression.as_str() {
         "" => data.to_vec(),
-        "zstd" => zstd::bulk::decompress(data, h.uncompressed_size as usize)
-            .map_err(|e| format!("zstd: {e}"))?,
+        "zstd" => {
+            // Streamed, not `bulk::decompress(data, uncompressed_size)`: that allocates what the
+            // (untrusted) header claims up front; this grows with what the data really inflates
+            // to, and stops one byte past the claim.
+            let mut out = Vec::new();
+            zstd::stream::read::Decoder::with_buffer(data)
+                .map_err(|e| format!("zstd: {e}"))?
+                .take(h.uncompressed_size + 1)
+                .read_to_end(&mut out)
+                .map_err(|e| format!("zstd: {e}"))?;
+            out
+        }
         other => return Err(format!("unsupported compression {other:?}")),
     };
     if out.len() as u64 != h.uncompressed_size {

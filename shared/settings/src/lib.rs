@@ -199,16 +199,16 @@ pub struct Pipeline {
     pub tau: u64,
     /// Views per frame.
     pub views: u32,
-    /// Image height, a multiple of 14 (the patch models' grid), at least 32.
+    /// Image height, a multiple of 14 (the patch models' grid) from 32 to 8190.
     pub height: u32,
-    /// Image width, a multiple of 14, at least 32.
+    /// Image width, a multiple of 14 from 32 to 8190.
     pub width: u32,
     /// Proprioception values per frame (the simulator's: x, y, z, yaw, opening per arm).
     pub proprio_dim: u32,
     /// Action values per step (the simulator's: x, y, z, yaw, grip per arm).
     pub action_dim: u32,
-    /// Camera rate in Hz, also the action step period (the control rate; with chunk execution the
-    /// camera observes once per `n_action_steps` periods).
+    /// Camera rate in Hz (0.01 to 10000), also the action step period (the control rate; with
+    /// chunk execution the camera observes once per `n_action_steps` periods).
     pub rate_hz: f64,
     /// How action chunks are executed: `receding` (replan every period) or `chunk`.
     pub execution: Execution,
@@ -387,6 +387,8 @@ impl Pipeline {
 
     /// Every check, in key order; the first failure is returned.
     pub fn validate(&self) -> Result<(), SettingsError> {
+        // Longest accepted time setting (31 years): larger ones do not fit a Duration.
+        const MAX_SECONDS: f64 = 1e9;
         Namespace::new(&self.namespace).map_err(|e| bad("pipeline.namespace", e.to_string()))?;
         if self.tau < 1 {
             return Err(bad(
@@ -404,10 +406,13 @@ impl Pipeline {
             (self.height, "pipeline.height"),
             (self.width, "pipeline.width"),
         ] {
-            if !x.is_multiple_of(14) || x < 32 {
+            if !x.is_multiple_of(14) || !(32..=8190).contains(&x) {
                 return Err(bad(
                     key,
-                    format!("{x}: expected a multiple of 14, at least 32 (the patch models' grid)"),
+                    format!(
+                        "{x}: expected a multiple of 14 from 32 to 8190 (the patch models' grid; \
+                         the frame header's largest side)"
+                    ),
                 ));
             }
         }
@@ -419,10 +424,11 @@ impl Pipeline {
                 return Err(bad(key, format!("{x}: expected 1..=64")));
             }
         }
-        if !(self.rate_hz > 0.0 && self.rate_hz.is_finite()) {
+        // Bounded, not just positive: the period 1/rate becomes a Duration.
+        if !(0.01..=10_000.0).contains(&self.rate_hz) {
             return Err(bad(
                 "pipeline.rate_hz",
-                format!("{}: expected > 0", self.rate_hz),
+                format!("{}: expected 0.01 to 10000 (Hz)", self.rate_hz),
             ));
         }
         if !(1..=8).contains(&self.n_action_steps) {
@@ -434,19 +440,19 @@ impl Pipeline {
                 ),
             ));
         }
-        if !(self.duration >= 0.0 && self.duration.is_finite()) {
+        if !(0.0..=MAX_SECONDS).contains(&self.duration) {
             return Err(bad(
                 "pipeline.duration",
                 format!(
-                    "{}: expected seconds ≥ 0 (0 = until interrupted)",
+                    "{}: expected seconds from 0 to 1e9 (0 = until interrupted)",
                     self.duration
                 ),
             ));
         }
-        if !(self.ready_timeout > 0.0 && self.ready_timeout.is_finite()) {
+        if !(self.ready_timeout > 0.0 && self.ready_timeout <= MAX_SECONDS) {
             return Err(bad(
                 "pipeline.ready_timeout",
-                format!("{}: expected seconds > 0", self.ready_timeout),
+                format!("{}: expected seconds > 0, at most 1e9", self.ready_timeout),
             ));
         }
         self.validate_models()?;
@@ -516,10 +522,14 @@ impl Pipeline {
 
     fn validate_camera(&self) -> Result<(), SettingsError> {
         let c = &self.camera;
-        if !(c.speed >= 0.0 && c.speed.is_finite()) {
+        // 0, or a factor the replay's gap / speed Duration survives.
+        if !(c.speed == 0.0 || (1e-3..=1e6).contains(&c.speed)) {
             return Err(bad(
                 "pipeline.camera.speed",
-                format!("{}: expected ≥ 0", c.speed),
+                format!(
+                    "{}: expected 0 (as fast as possible) or 0.001 to 1e6",
+                    c.speed
+                ),
             ));
         }
         match c.source {
@@ -715,6 +725,12 @@ mod tests {
         assert_eq!(key(&|p| p.views = 3), "pipeline.views");
         assert_eq!(key(&|p| p.views = 0), "pipeline.views");
         assert_eq!(key(&|p| p.rate_hz = 0.0), "pipeline.rate_hz");
+        // Values whose Durations would overflow (a panic in `period()` / `run_time()` before).
+        assert_eq!(key(&|p| p.rate_hz = 1e-30), "pipeline.rate_hz");
+        assert_eq!(key(&|p| p.rate_hz = f64::NAN), "pipeline.rate_hz");
+        assert_eq!(key(&|p| p.duration = 1e300), "pipeline.duration");
+        assert_eq!(key(&|p| p.ready_timeout = 1e300), "pipeline.ready_timeout");
+        assert_eq!(key(&|p| p.width = 14 * 1000), "pipeline.width");
         assert_eq!(key(&|p| p.duration = -1.0), "pipeline.duration");
         assert_eq!(key(&|p| p.namespace = "a b".into()), "pipeline.namespace");
         assert_eq!(
@@ -726,6 +742,7 @@ mod tests {
             "pipeline.camera.task"
         );
         assert_eq!(key(&|p| p.camera.speed = -1.0), "pipeline.camera.speed");
+        assert_eq!(key(&|p| p.camera.speed = 1e-300), "pipeline.camera.speed");
         assert_eq!(
             key(&|p| p.camera.source = Source::Replay),
             "pipeline.camera.replay"

@@ -278,7 +278,15 @@ pub fn is_episode(rec: &Recording) -> bool {
 impl Episode {
     /// Reads and checks an episode file.
     pub fn read(path: &Path) -> Result<Self, Error> {
-        let rec = Recording::read(path)?;
+        Self::from_recording(path, Recording::read(path)?)
+    }
+
+    /// Parses and checks an episode file's bytes (`path` names it in errors).
+    pub fn parse(path: &Path, bytes: &[u8]) -> Result<Self, Error> {
+        Self::from_recording(path, Recording::parse(path, bytes)?)
+    }
+
+    fn from_recording(path: &Path, rec: Recording) -> Result<Self, Error> {
         let bad = |why: String| Error::NotAnEpisode {
             path: path.to_owned(),
             why,

@@ -116,13 +116,23 @@ impl Transport {
                 Some(Box::new(e)),
             )
         })?;
+        // The runtime folder holds the event sockets: it must be ours alone (`access`).
+        let base = Self::runtime_root();
+        let root = base.join(namespace.as_str());
+        crate::access::create_private_dir(&base, &root).map_err(|w| setup(w, None))?;
         let node = NodeBuilder::new()
             .name(&name)
             .config(&config)
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<ipc::Service>()
             .map_err(|e| setup("cannot create iceoryx2 node".into(), Some(Box::new(e))))?;
-        let root = Self::runtime_root().join(namespace.as_str());
+        for f in crate::access::restrict_node_counter(&Self::shm_prefix(namespace)) {
+            tracing::warn!(
+                file = %f,
+                "another user owns this namespace's iceoryx2 node counter: it can disturb node ids \
+                 (no frames or features are readable through it)"
+            );
+        }
         let tp = Self {
             namespace: namespace.clone(),
             config,
@@ -137,7 +147,7 @@ impl Transport {
     }
 
     /// The iceoryx2 configuration of a namespace: root `$R3DP_RUNTIME_DIR/<ns>/` (default
-    /// `<tmp>/r3dp/<ns>/`) and shared-memory prefix `r3dp<hash of ns>_`, dead-node cleanup on.
+    /// `<tmp>/r3dp-<uid>/<ns>/`, one folder per user) and shared-memory prefix `r3dp<hash of ns>_`, dead-node cleanup on.
     ///
     /// The prefix is a hash rather than the name because iceoryx2 names its event sockets
     /// `<root><prefix><id>.event` and Unix socket paths are short (107 bytes).
@@ -206,15 +216,29 @@ impl Transport {
         out
     }
 
-    /// Name prefix of `namespace`'s shared-memory segments in `/dev/shm`.
+    /// Name prefix of `namespace`'s shared-memory segments in `/dev/shm`: a hash of this user's id
+    /// and the namespace, so two users' pipelines of the same name never meet in `/dev/shm`
+    /// (`/dev/shm` is one folder for everyone).
     pub fn shm_prefix(namespace: &Namespace) -> String {
-        format!("r3dp{:08x}_", fnv1a32(namespace.as_str().as_bytes()))
+        // SAFETY: geteuid has no preconditions and cannot fail.
+        let uid = unsafe { libc::geteuid() };
+        let key = format!("{uid}/{}", namespace.as_str());
+        format!("r3dp{:08x}_", fnv1a32(key.as_bytes()))
+    }
+
+    /// The folder of `namespace`'s iceoryx2 node and service files and event sockets.
+    pub fn runtime_dir(namespace: &Namespace) -> PathBuf {
+        Self::runtime_root().join(namespace.as_str())
     }
 
     fn runtime_root() -> PathBuf {
         std::env::var_os("R3DP_RUNTIME_DIR")
             .map(PathBuf::from)
-            .unwrap_or_else(|| std::env::temp_dir().join("r3dp"))
+            .unwrap_or_else(|| {
+                // SAFETY: geteuid has no preconditions and cannot fail.
+                let uid = unsafe { libc::geteuid() };
+                std::env::temp_dir().join(format!("r3dp-{uid}"))
+            })
     }
 
     /// The namespace.

@@ -32,6 +32,7 @@
 //! ```
 #![warn(missing_docs)]
 
+pub mod access;
 mod block;
 mod context;
 mod error;

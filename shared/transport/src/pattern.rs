@@ -50,7 +50,9 @@ pub fn intrinsics(v: usize, width: u32, height: u32) -> [f64; 9] {
 pub fn extrinsics(v: usize, frame_id: u64) -> [f64; 16] {
     let a = 0.3 * v as f64;
     let (s, c) = a.sin_cos();
-    let tx = frame_id as f64 * 1e-3;
+    // The frame within its camera start (the id's low 32 bits): a restarted camera's ids are
+    // `n · 2³² + k`, which would put the camera kilometres away.
+    let tx = f64::from(frame_id as u32) * 1e-3;
     [
         c, 0.0, s, tx, //
         0.0, 1.0, 0.0, 0.5, //
@@ -75,7 +77,9 @@ pub fn frame_header(
         width,
         pixel_format: PixelFormat::Rgb8Planar as u32,
         proprio_len,
-        // One long episode: key frames at ids ≡ 0 (mod τ).
+        // One long episode per camera start: its frames within the start (the id's low 32 bits,
+        // `r3dp_schemas::GENERATION_FRAMES`), so key frames are ids ≡ 0 (mod τ) on a first start
+        // and every restart begins with one.
         episode_frame: frame_id as u32,
         ..Default::default()
     };

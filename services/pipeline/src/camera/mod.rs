@@ -149,15 +149,10 @@ impl FrameSource {
     /// Offers a received chunk to the source (the simulator executes it).
     fn offer(&mut self, h: &ActionChunkHeader, payload: &[u8], lat: &mut Monitor) {
         if let Self::Sim(sim) = self
-            && !sim.offer(h, payload)
+            && let Err(why) = sim.offer(h, payload)
         {
             lat.rejected += 1;
-            tracing::error!(
-                frame = h.obs_frame_id,
-                "action chunk with action_dim {} rejected: the simulator takes {}",
-                h.action_dim,
-                r3dp_sim::ACTION_DIM
-            );
+            tracing::error!(frame = h.obs_frame_id, "action chunk rejected: {why}");
         }
     }
 
@@ -232,7 +227,10 @@ pub fn run(a: CameraArgs) -> Result<()> {
     let mut digest = std::collections::hash_map::DefaultHasher::new();
     let period = p.period();
     let start = Instant::now();
-    let mut id = 0u64;
+    // Ids continue past every earlier start of this camera (`r3dp_schemas::first_frame_id`), so a
+    // restart never looks like old frames downstream; `id - first` counts this start's frames.
+    let first = r3dp_schemas::first_frame_id(s.generation);
+    let mut id = first;
     let mut chunks = Chunks {
         actions,
         exec: Executor::default(),
@@ -253,9 +251,9 @@ pub fn run(a: CameraArgs) -> Result<()> {
         FrameSource::Sim(sim) => a.episodes > 0 && sim.finished() >= a.episodes,
         _ => false,
     };
-    while !shutdown::requested() && (a.frames == 0 || id < a.frames) && !finished(&source) {
+    while !shutdown::requested() && (a.frames == 0 || id - first < a.frames) && !finished(&source) {
         lat.tick();
-        if simulated && id > 0 {
+        if simulated && id > first {
             // Simulated time: the transition to frame `id` waits for the chunk of frame `id − 1`.
             let mut since = Instant::now();
             while !shutdown::requested() && chunks.newest.is_none_or(|n| n + 1 < id) {
@@ -270,7 +268,7 @@ pub fn run(a: CameraArgs) -> Result<()> {
                 break;
             }
         }
-        if chunked && id > 0 {
+        if chunked && id > first {
             // The chunk of frame `id − 1`: its first n steps, one per control period, until the
             // episode ends (the next episode's first frame is observed at once).
             for k in 0..p.n_action_steps {
@@ -298,7 +296,7 @@ pub fn run(a: CameraArgs) -> Result<()> {
         let h = if chunked {
             source.observe(id, loan.payload_mut())?
         } else {
-            let due = start + period.mul_f64(id as f64);
+            let due = start + period.mul_f64((id - first) as f64);
             let Some(h) = source.next(p, id, due, simulated, loan.payload_mut())? else {
                 break;
             };
@@ -313,7 +311,7 @@ pub fn run(a: CameraArgs) -> Result<()> {
     }
     // Execute the chunks still in flight for a moment, so the last frames' actions are counted.
     let until = Instant::now() + Duration::from_secs(2);
-    while !shutdown::requested() && Instant::now() < until && chunks.exec.chunks < id {
+    while !shutdown::requested() && Instant::now() < until && chunks.exec.chunks < id - first {
         chunks.take(Some(Duration::from_millis(50)), id, &mut source, &mut lat)?;
     }
     let exec = &chunks.exec;
@@ -325,7 +323,8 @@ pub fn run(a: CameraArgs) -> Result<()> {
         println!("episodes — {}", e.line());
     }
     println!(
-        "sent {id} frames (digest {:016x}); {} chunks, {} steps executed, {} stale steps skipped{}",
+        "sent {} frames (digest {:016x}); {} chunks, {} steps executed, {} stale steps skipped{}",
+        id - first,
         digest.finish(),
         exec.chunks,
         exec.executed,

@@ -33,7 +33,7 @@ pub fn due_step(h: &ActionChunkHeader, at: Due) -> Option<u32> {
     match at {
         Due::WallNs(now) => {
             let half = h.dt_ns / 2;
-            (0..h.horizon).find(|&k| h.step_time_ns(k) + half >= now)
+            (0..h.horizon).find(|&k| h.step_time_ns(k).saturating_add(half) >= now)
         }
         Due::Frame(id) => {
             let k = id.checked_sub(h.obs_frame_id)?;
@@ -111,26 +111,46 @@ impl SimSource {
         h
     }
 
-    /// Keeps the chunk if it is newer than the one held; `false` if it does not fit the simulator.
-    pub fn offer(&mut self, h: &ActionChunkHeader, payload: &[u8]) -> bool {
-        if h.action_dim as usize != r3dp_sim::ACTION_DIM
-            || payload.len() < h.horizon as usize * h.action_dim as usize * 4
-        {
-            return false;
+    /// Keeps the chunk if it is newer than the one held; why not if it does not fit the simulator:
+    /// its action width, a short payload, or a NaN or infinite action (a policy fault: the world
+    /// would hold those components silently, so the chunk is refused and counted instead).
+    pub fn offer(&mut self, h: &ActionChunkHeader, payload: &[u8]) -> Result<(), String> {
+        if h.action_dim as usize != r3dp_sim::ACTION_DIM {
+            return Err(format!(
+                "action_dim {}: the simulator takes {}",
+                h.action_dim,
+                r3dp_sim::ACTION_DIM
+            ));
+        }
+        let n = h.horizon as usize * h.action_dim as usize;
+        let Some(bytes) = payload.get(..4 * n) else {
+            return Err(format!(
+                "payload of {} bytes for {} × {} actions",
+                payload.len(),
+                h.horizon,
+                h.action_dim
+            ));
+        };
+        let values: Vec<f32> = bytes
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect();
+        if let Some(i) = values.iter().position(|x| !x.is_finite()) {
+            return Err(format!(
+                "action {i} (step {}, joint {}) is {}; expected finite values",
+                i / h.action_dim as usize,
+                i % h.action_dim as usize,
+                values[i]
+            ));
         }
         if self
             .chunk
             .as_ref()
             .is_none_or(|(old, _)| old.obs_frame_id < h.obs_frame_id)
         {
-            let n = h.horizon as usize * h.action_dim as usize;
-            let values = payload[..4 * n]
-                .chunks_exact(4)
-                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-                .collect();
             self.chunk = Some((*h, values));
         }
-        true
+        Ok(())
     }
 
     /// One control period: the newest chunk's due step, or hold the current pose; an episode that

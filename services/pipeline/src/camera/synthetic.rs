@@ -12,7 +12,8 @@ pub fn frame(p: &Pipeline, id: u64, payload: &mut [u8]) -> FrameHeader {
     h
 }
 
-/// Planar RGB with a pattern that moves with the frame id; proprio `sin(0.1·id + j)`.
+/// Planar RGB with a pattern that moves with the frame id; proprio `sin(0.1·k + j)`, `k` the frame
+/// within the camera start.
 fn fill(h: &FrameHeader, id: u64, payload: &mut [u8]) {
     let (hh, ww) = (h.height as usize, h.width as usize);
     let px = h.pixel_bytes();
@@ -25,7 +26,8 @@ fn fill(h: &FrameHeader, id: u64, payload: &mut [u8]) {
     payload[px..h.proprio_offset()].fill(0);
     let off = h.proprio_offset();
     for j in 0..h.proprio_len as usize {
-        let v = (0.1 * id as f32 + j as f32).sin();
+        // Within the camera start (low 32 bits): f32 cannot resolve a restarted camera's ids.
+        let v = (0.1 * (id as u32) as f32 + j as f32).sin();
         payload[off + 4 * j..off + 4 * j + 4].copy_from_slice(&v.to_le_bytes());
     }
 }

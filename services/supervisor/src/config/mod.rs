@@ -173,8 +173,12 @@ fn check_nodes(
             (n.restart_window, "restart_window"),
             (n.health_check_timeout, "health_check_timeout"),
         ] {
-            if !(x > 0.0 && x.is_finite()) {
-                return Err(err(&key(k), format!("{x}: expected seconds > 0")));
+            // Bounded: larger values do not fit a Duration.
+            if !(x > 0.0 && x <= 1e9) {
+                return Err(err(
+                    &key(k),
+                    format!("{x}: expected seconds > 0, at most 1e9"),
+                ));
             }
         }
         nodes.push(Node {
