@@ -437,6 +437,21 @@ const BUNDLE: &str = concat!(
     "/../../checkpoints/policy-r3dp-pick-place.safetensors"
 );
 
+/// Settings flags that serve [`BUNDLE`] as the default demo does: chunk execution, the simulator
+/// camera on pick-place from the first held-out seed.
+const BUNDLE_ON_SIM: [&str; 10] = [
+    "--bundle",
+    BUNDLE,
+    "--execution",
+    "chunk",
+    "--source",
+    "sim",
+    "--task",
+    "pick-place",
+    "--sim-seed",
+    "100000",
+];
+
 /// The shipped bundle through the five processes with chunk execution on simulated time: one
 /// observation frame per chunk, all 8 of whose steps are executed (none stale, no period without a
 /// step), and key frames every τ observations *of each episode* — they restart at the reset, so
@@ -449,18 +464,7 @@ fn the_trained_bundle_executes_chunks_and_restarts_key_frames_at_every_episode()
     let (frames, tau) = (17u64, 4u64);
     let ns = Namespace::unique("bundle");
     let out = std::env::temp_dir().join(format!("r3dp-pipeline-{ns}"));
-    let common = [
-        "--bundle",
-        BUNDLE,
-        "--execution",
-        "chunk",
-        "--source",
-        "sim",
-        "--task",
-        "pick-place",
-        "--sim-seed",
-        "100000",
-    ];
+    let common = BUNDLE_ON_SIM;
     let mut p = Pipeline::start_all(&ns, "lockstep", tau, &out, &common, &[]);
     let tp = Transport::new(&ns, "test-taps").unwrap();
     let mut frames_in = frames_tap(&tp);
@@ -534,18 +538,7 @@ fn in_realtime_every_episode_starts_from_the_s3df_of_its_first_frame() {
     let tau = 8u64;
     let ns = Namespace::unique("rtepisodes");
     let out = std::env::temp_dir().join(format!("r3dp-pipeline-{ns}"));
-    let common = [
-        "--bundle",
-        BUNDLE,
-        "--execution",
-        "chunk",
-        "--source",
-        "sim",
-        "--task",
-        "pick-place",
-        "--sim-seed",
-        "100000",
-    ];
+    let common = BUNDLE_ON_SIM;
     let mut p = Pipeline::start_all(&ns, "realtime", tau, &out, &common, &[]);
     let tp = Transport::new(&ns, "test-taps").unwrap();
     let mut frames_in: Subscriber<r3dp_schemas::FrameHeader> = tp
