@@ -8,6 +8,7 @@
 //! iceoryx2 when `receive` returns it (the bytes are already in its address space), for the socket when
 //! `read_exact` has copied the last byte. Results come from HDR histograms.
 
+mod faults;
 mod memory;
 mod models;
 mod pipeline;
@@ -39,6 +40,9 @@ enum Cmd {
     /// The real pipeline through the supervisor: naive vs R3DP at each τ, own process and in line,
     /// obs-encoder and action latency, per-stage breakdown, CDF plot, transport — one report.
     Pipeline(pipeline::Args),
+    /// Fault recovery under `r3dp up`: `kill -9` and SIGSTOP of each service, then of the
+    /// supervisor; time to ready, first output and a fresh action chunk, frames lost meanwhile.
+    Faults(faults::Args),
     /// Resident and shared memory of every service at start, after warm-up and after a long run.
     Memory(memory::Args),
     /// Simulator steps/s (physics + both views) and scripted-expert success rates.
@@ -86,6 +90,7 @@ fn main() {
         Cmd::Sim(a) => sim::run(a),
         Cmd::Pipeline(a) => pipeline::run(a),
         Cmd::Memory(a) => memory::run(a),
+        Cmd::Faults(a) => faults::run(a),
         Cmd::Summary { files } => summary(&files),
         Cmd::TransportRx(a) => transport::rx(a),
     };

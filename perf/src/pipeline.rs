@@ -7,6 +7,12 @@
 //! - **in line** (how the paper measures it): the fast encoder runs VGGT itself on each key frame, so
 //!   a key frame's latency includes the VGGT encode and the mean falls with τ.
 //!
+//! The configurations run **interleaved in rounds** (A B C … A B C …): a VM stall or a noisy neighbour
+//! then hits every configuration of a round alike, and the per-round ratio R3DP p99 / fast-path-alone
+//! p99 — paired within a round — gets a bootstrap 95 % interval over rounds. One long run per
+//! configuration gave p99 ratios from 0.27 to 2.72 over five sweeps: its p99 over ~450 frames was
+//! decided by a few stalls that hit one configuration and not the other.
+//!
 //! Reports observation-encoder latency (capture → fused embedding, `fuser.end_to_end`) and action
 //! latency (capture → chunk, `policy.end_to_end`) from the services' HDR histograms, the per-stage
 //! breakdown (queue wait = send → receive, compute), deadline misses at the control period, latency
@@ -26,9 +32,16 @@ use std::path::PathBuf;
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// Seconds per configuration.
+    /// Seconds per configuration and round.
     #[arg(long, default_value_t = 20.0)]
     seconds: f64,
+    /// Rounds: every configuration runs once per round, in the same order (the defaults give each
+    /// configuration 1 000 frames at 10 Hz in all).
+    #[arg(long, default_value_t = 5)]
+    rounds: usize,
+    /// Seed of the bootstrap resampling.
+    #[arg(long, default_value_t = 0)]
+    bootstrap_seed: u64,
     /// τ values for R3DP.
     #[arg(long, value_delimiter = ',', default_value = "2,4,8,16,32")]
     taus: Vec<u64>,
@@ -73,6 +86,8 @@ impl System {
 struct Run {
     system: System,
     inline: bool,
+    /// The round it ran in (pooled runs: the number of rounds pooled).
+    round: usize,
     /// The settings it ran with, as the supervisor's overrides spell them.
     mode: Mode,
     tau: u64,
@@ -154,6 +169,7 @@ fn recording(a: &Args) -> Result<PathBuf> {
 pub fn run(a: Args) -> Result<()> {
     r3dp_transport::shutdown::install()?;
     ensure!(a.seconds > 0.0, "--seconds must be positive");
+    ensure!(a.rounds >= 1, "--rounds must be at least 1");
     ensure!(
         a.taus.iter().all(|&t| t >= 1),
         "--taus must be at least 1 each"
@@ -184,71 +200,88 @@ pub fn run(a: Args) -> Result<()> {
             plan.push((System::R3dp(t), true, Mode::Inline, t));
         }
     }
-    let mut runs: Vec<Run> = Vec::new();
-    for (i, &(system, inline, mode, tau)) in plan.iter().enumerate() {
-        let mut c = Config::embedded_default()?;
-        // The seeded presets, as RESULTS.md measured them.
-        c.with_random_weights();
-        c.apply(&Overrides {
-            mode: Some(mode),
-            namespace: Some(r3dp_schemas::Namespace::unique(&format!("perf{i}")).to_string()),
-            tau: Some(tau),
-            duration: Some(a.seconds),
-            out: Some(a.out.join("pipeline-runs").join(format!("run{i}"))),
-            camera: Some(Camera {
-                source: Source::Replay,
-                task: "pick-place".into(),
-                sim_seed: 0,
-                replay: Some(recording.clone()),
-                speed: 1.0,
-            }),
-            ..Overrides::default()
-        })?;
-        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-        if !a.no_pin && cores >= 2 {
-            for n in &mut c.nodes {
-                let core = if n.stage == Some(Stage::SlowEncoder) {
-                    cores - 1
-                } else {
-                    0
-                };
-                n.cpu_affinity = Some(vec![core]);
+    let mut rounds: Vec<Run> = Vec::new();
+    'rounds: for round in 0..a.rounds {
+        for (i, &(system, inline, mode, tau)) in plan.iter().enumerate() {
+            let mut c = Config::embedded_default()?;
+            // The seeded presets, as RESULTS.md measured them.
+            c.with_random_weights();
+            c.apply(&Overrides {
+                mode: Some(mode),
+                namespace: Some(r3dp_schemas::Namespace::unique(&format!("perf{i}")).to_string()),
+                tau: Some(tau),
+                duration: Some(a.seconds),
+                out: Some(
+                    a.out
+                        .join("pipeline-runs")
+                        .join(format!("round{round}"))
+                        .join(format!("run{i}")),
+                ),
+                camera: Some(Camera {
+                    source: Source::Replay,
+                    task: "pick-place".into(),
+                    sim_seed: 0,
+                    replay: Some(recording.clone()),
+                    speed: 1.0,
+                }),
+                ..Overrides::default()
+            })?;
+            let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+            if !a.no_pin && cores >= 2 {
+                for n in &mut c.nodes {
+                    let core = if n.stage == Some(Stage::SlowEncoder) {
+                        cores - 1
+                    } else {
+                        0
+                    };
+                    n.cpu_affinity = Some(vec![core]);
+                }
+            }
+            let placement = if inline { "in line" } else { "own process" };
+            eprintln!(
+                "[round {}/{}, {}/{}] {} ({placement}): {} s …",
+                round + 1,
+                a.rounds,
+                i + 1,
+                plan.len(),
+                system.name(),
+                a.seconds
+            );
+            let report = Supervisor::new(c.clone()).run()?;
+            if let Outcome::Failed(why) = &report.outcome {
+                anyhow::bail!("{} ({placement}): {why}", system.name());
+            }
+            let _ = r3dp_supervisor::report(&c, &report)?;
+            let file = c.pipeline.out.join("histograms.json");
+            let text =
+                std::fs::read_to_string(&file).with_context(|| format!("{}", file.display()))?;
+            rounds.push(Run {
+                system,
+                inline,
+                round,
+                mode,
+                tau,
+                hist: Histograms::from_json(&text)?,
+                beats: report
+                    .nodes
+                    .iter()
+                    .filter_map(|n| Some((n.id.clone(), n.heartbeat.clone()?)))
+                    .collect(),
+            });
+            if r3dp_transport::shutdown::requested() {
+                break 'rounds;
             }
         }
-        let placement = if inline { "in line" } else { "own process" };
-        eprintln!(
-            "[{}/{}] {} ({placement}): {} s …",
-            i + 1,
-            plan.len(),
-            system.name(),
-            a.seconds
-        );
-        let report = Supervisor::new(c.clone()).run()?;
-        if let Outcome::Failed(why) = &report.outcome {
-            anyhow::bail!("{} ({placement}): {why}", system.name());
-        }
-        let _ = r3dp_supervisor::report(&c, &report)?;
-        let file = c.pipeline.out.join("histograms.json");
-        let text = std::fs::read_to_string(&file).with_context(|| format!("{}", file.display()))?;
-        runs.push(Run {
-            system,
-            inline,
-            mode,
-            tau,
-            hist: Histograms::from_json(&text)?,
-            beats: report
-                .nodes
-                .iter()
-                .filter_map(|n| Some((n.id.clone(), n.heartbeat.clone()?)))
-                .collect(),
-        });
-        if r3dp_transport::shutdown::requested() {
-            break;
-        }
     }
+    let runs = pool(&rounds, &plan)?;
     let svg = a.out.join("pipeline-cdf.svg");
     plot_cdfs(&runs, &a.taus, &svg)?;
-    let md = render(&runs, &a, transport_md.as_deref());
+    let md = render(
+        &runs,
+        &a,
+        transport_md.as_deref(),
+        &render_rounds(&rounds, &a),
+    );
     println!("{md}");
     write_atomic(&a.out.join("pipeline.md"), md.as_bytes())?;
     write_atomic(&a.out.join("pipeline.csv"), csv(&runs).as_bytes())?;
@@ -327,7 +360,7 @@ fn plot_cdfs(runs: &[Run], taus: &[u64], svg: &std::path::Path) -> Result<()> {
     plot::cdf_svg(svg, &panels, x_max)
 }
 
-fn render(runs: &[Run], a: &Args, transport_md: Option<&str>) -> String {
+fn render(runs: &[Run], a: &Args, transport_md: Option<&str>, rounds_md: &str) -> String {
     let taus = a
         .taus
         .iter()
@@ -341,9 +374,10 @@ fn render(runs: &[Run], a: &Args, transport_md: Option<&str>) -> String {
     );
     let mut s = format!(
         "# Pipeline latency: naive vs R3DP across τ\n\n\
-         `cargo run --release -p r3dp-perf -- pipeline --seconds {} --taus {taus}{}` — the \
-         service processes of each configuration through the supervisor, replaying the same scripted \
-         pick-place recording at 10 Hz; CPU presets, one thread per service; {}. Obs encoder = \
+         `cargo run --release -p r3dp-perf -- pipeline --seconds {} --rounds {} --taus {taus}{}` — \
+         the service processes of each configuration through the supervisor, replaying the same \
+         scripted pick-place recording at 10 Hz, {} interleaved rounds of {} s per configuration \
+         (the tables pool the rounds); CPU presets, one thread per service; {}. Obs encoder = \
          capture → fused embedding (`fuser.end_to_end`); action = capture → chunk \
          (`policy.end_to_end`); misses = outputs later than the 100 ms control period. ms. Both naive rows run \
          the same variant, DP+VGGT+MVFF — VGGT on every frame into MVFF with PRoPE, no TFPNet — \
@@ -351,7 +385,10 @@ fn render(runs: &[Run], a: &Args, transport_md: Option<&str>) -> String {
          | system | placement | settings | obs p50 | obs p90 | obs p99 | obs p99.9 | obs max | obs mean | action p50 | action p99 | action mean | chunks | obs misses | action misses |\n\
          |---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
         a.seconds,
+        a.rounds,
         flags,
+        a.rounds,
+        a.seconds,
         if a.no_pin {
             "services unpinned"
         } else {
@@ -423,6 +460,7 @@ fn render(runs: &[Run], a: &Args, transport_md: Option<&str>) -> String {
             ratio(&ni, &ri, true),
         );
     }
+    s += rounds_md;
     s += "\nPer-stage breakdown, p50 / p99 in ms (queue = send → receive: transport plus time \
           waiting behind the stage's previous input; compute = the stage's own work):\n\n\
           | system | placement | slow compute | fast queue | fast compute | fuser queue | fuser compute | policy queue | policy compute |\n\
@@ -459,4 +497,203 @@ fn render(runs: &[Run], a: &Args, transport_md: Option<&str>) -> String {
     s += "\nHDR histograms of every run: `pipeline-histograms.json` (stages prefixed by the run), \
           every stage's summary: `pipeline.csv`.\n";
     s
+}
+
+/// One run per configuration of the plan: its rounds merged (histograms added, counters summed).
+fn pool(rounds: &[Run], plan: &[(System, bool, Mode, u64)]) -> Result<Vec<Run>> {
+    let mut out = Vec::new();
+    for &(system, inline, mode, tau) in plan {
+        let of: Vec<&Run> = rounds
+            .iter()
+            .filter(|r| r.system == system && r.inline == inline)
+            .collect();
+        if of.is_empty() {
+            continue;
+        }
+        let mut hist = Histograms::new();
+        let mut beats: Vec<(String, Heartbeat)> = Vec::new();
+        for r in &of {
+            hist.merge(&r.hist)?;
+            for (id, b) in &r.beats {
+                match beats.iter_mut().find(|(x, _)| x == id) {
+                    Some((_, acc)) => {
+                        acc.produced += b.produced;
+                        acc.rejected += b.rejected;
+                        acc.deadline_misses += b.deadline_misses;
+                        acc.dropped += b.dropped;
+                    }
+                    None => beats.push((id.clone(), b.clone())),
+                }
+            }
+        }
+        out.push(Run {
+            system,
+            inline,
+            round: of.len(),
+            mode,
+            tau,
+            hist,
+            beats,
+        });
+    }
+    Ok(out)
+}
+
+/// Bootstrap resamples.
+const RESAMPLES: usize = 10_000;
+/// The claim under test: R3DP's p99 within this factor of the fast path alone's.
+const CLAIM: f64 = 1.15;
+
+/// SplitMix64, the bootstrap's seeded generator.
+struct SplitMix(u64);
+
+impl SplitMix {
+    fn next(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+}
+
+/// Geometric mean of `ratios` and its bootstrap 95 % interval, resampling rounds.
+fn bootstrap(ratios: &[f64], seed: u64) -> (f64, f64, f64) {
+    let logs: Vec<f64> = ratios.iter().map(|r| r.ln()).collect();
+    let n = logs.len();
+    let est = (logs.iter().sum::<f64>() / n as f64).exp();
+    let mut rng = SplitMix(seed);
+    let mut means: Vec<f64> = (0..RESAMPLES)
+        .map(|_| {
+            (0..n)
+                .map(|_| logs[(rng.next() % n as u64) as usize])
+                .sum::<f64>()
+                / n as f64
+        })
+        .collect();
+    means.sort_by(f64::total_cmp);
+    (
+        est,
+        means[RESAMPLES / 40].exp(),
+        means[RESAMPLES - 1 - RESAMPLES / 40].exp(),
+    )
+}
+
+/// Rounds at which a 95 % interval of the geometric mean would be ±15 % wide, from the spread of
+/// the log ratios measured (`None` with fewer than two).
+fn rounds_needed(ratios: &[f64]) -> Option<u64> {
+    let n = ratios.len();
+    if n < 2 {
+        return None;
+    }
+    let logs: Vec<f64> = ratios.iter().map(|r| r.ln()).collect();
+    let mean = logs.iter().sum::<f64>() / n as f64;
+    let var = logs.iter().map(|l| (l - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
+    Some(((1.96 * var.sqrt() / CLAIM.ln()).powi(2)).ceil().max(1.0) as u64)
+}
+
+/// The per-round p50 / p99 of the own-process fast path and R3DP runs, and the paired ratio with
+/// its bootstrap interval and verdict for each τ.
+fn render_rounds(rounds: &[Run], a: &Args) -> String {
+    let n = rounds.iter().map(|r| r.round + 1).max().unwrap_or(0);
+    let obs = |system: System, round: usize| {
+        rounds
+            .iter()
+            .find(|r| r.system == system && !r.inline && r.round == round)
+            .and_then(|r| r.summary("fuser.end_to_end"))
+    };
+    let mut s = format!(
+        "\n## The 15 % claim, interleaved: R3DP p99 / fast path alone p99, paired per round\n\n\
+         {n} rounds; each round runs every configuration once, in the order above, {} s each. \
+         Obs-encoder (`fuser.end_to_end`) p50 / p99 in ms per round, own process. The ratio is \
+         taken within a round; *estimate* = its geometric mean over rounds; *95 % interval* = \
+         bootstrap over rounds ({RESAMPLES} resamples, seed {}); *rounds needed* = rounds at which \
+         that interval would be ±15 % wide, from the spread measured here. Verdict: *holds* when \
+         the interval's upper end is ≤ {CLAIM}, *refuted* when its lower end is above it, else \
+         *not resolved*.\n\n| system |",
+        a.seconds, a.bootstrap_seed
+    );
+    for r in 1..=n {
+        let _ = write!(s, " round {r} |");
+    }
+    s += "\n|---|";
+    s += &"---|".repeat(n);
+    s += "\n";
+    let systems: Vec<System> = std::iter::once(System::FastAlone)
+        .chain(a.taus.iter().map(|&t| System::R3dp(t)))
+        .collect();
+    for &system in &systems {
+        let _ = write!(s, "| {} |", system.name());
+        for r in 0..n {
+            let cell = obs(system, r).map_or("-".into(), |x| {
+                format!("{} / {}", ms(x.p50_ns as f64), ms(x.p99_ns as f64))
+            });
+            let _ = write!(s, " {cell} |");
+        }
+        s += "\n";
+    }
+    s += "\n| τ | p99 ratio per round | estimate | 95 % interval | verdict | rounds needed |\n\
+          |---|---|---|---|---|---|\n";
+    for &t in &a.taus {
+        let ratios: Vec<f64> = (0..n)
+            .filter_map(|r| {
+                let (x, f) = (obs(System::R3dp(t), r)?, obs(System::FastAlone, r)?);
+                (f.p99_ns > 0 && x.p99_ns > 0).then(|| x.p99_ns as f64 / f.p99_ns as f64)
+            })
+            .collect();
+        let per_round = ratios
+            .iter()
+            .map(|r| format!("{r:.2}"))
+            .collect::<Vec<_>>()
+            .join(", ");
+        if ratios.len() < 2 {
+            let _ = writeln!(s, "| {t} | {per_round} | - | - | fewer than 2 rounds | - |");
+            continue;
+        }
+        let (est, lo, hi) = bootstrap(&ratios, a.bootstrap_seed ^ t);
+        let need = rounds_needed(&ratios);
+        let verdict = if hi <= CLAIM {
+            "**holds**".to_owned()
+        } else if lo > CLAIM {
+            "**refuted**".to_owned()
+        } else {
+            format!("not resolved by {} rounds", ratios.len())
+        };
+        let _ = writeln!(
+            s,
+            "| {t} | {per_round} | {est:.2} | [{lo:.2}, {hi:.2}] | {verdict} | {} |",
+            need.map_or("-".into(), |n| n.to_string())
+        );
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_bootstrap_interval_holds_the_estimate_and_narrows_with_agreeing_rounds() {
+        let noisy = [0.8, 1.3, 0.9, 1.6, 1.1];
+        let (est, lo, hi) = bootstrap(&noisy, 7);
+        assert!(lo < est && est < hi, "{lo} {est} {hi}");
+        let calm = [1.02, 1.04, 1.03, 1.05, 1.03];
+        let (e2, lo2, hi2) = bootstrap(&calm, 7);
+        assert!(
+            hi2 - lo2 < (hi - lo) / 5.0,
+            "[{lo2}, {hi2}] vs [{lo}, {hi}]"
+        );
+        assert!((e2 - 1.034).abs() < 0.002, "{e2}");
+        // Same seed, same interval.
+        assert_eq!(bootstrap(&noisy, 7), (est, lo, hi));
+    }
+
+    #[test]
+    fn rounds_needed_grows_with_the_spread() {
+        assert_eq!(rounds_needed(&[1.0]), None);
+        let calm = rounds_needed(&[1.02, 1.04, 1.03, 1.05, 1.03]).unwrap();
+        let noisy = rounds_needed(&[0.5, 2.0, 0.9, 1.6, 1.1]).unwrap();
+        assert_eq!(calm, 1);
+        assert!(noisy > 10, "{noisy}");
+    }
 }

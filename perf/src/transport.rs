@@ -54,16 +54,28 @@ pub enum Mode {
     IoxPoll,
     /// iceoryx2 event wake-up, then the consumer reads every payload byte.
     IoxEventRead,
+    /// iceoryx2, consumer sleeps until just before the next sample is due, then spins
+    /// (`WaitStrategy::Predict`, margin `PREDICT_MARGIN`).
+    IoxPredict,
     /// Unix domain stream socket, blocking `read_exact` of the whole message.
     Uds,
 }
 
 impl Mode {
-    const ALL: [Mode; 4] = [Mode::IoxEvent, Mode::IoxPoll, Mode::IoxEventRead, Mode::Uds];
+    const ALL: [Mode; 5] = [
+        Mode::IoxEvent,
+        Mode::IoxPoll,
+        Mode::IoxPredict,
+        Mode::IoxEventRead,
+        Mode::Uds,
+    ];
     fn label(self) -> &'static str {
         match self {
             Mode::IoxEvent => "iceoryx2 zero-copy (event wake-up)",
             Mode::IoxPoll => "iceoryx2 zero-copy (busy-poll)",
+            Mode::IoxPredict => {
+                "iceoryx2 zero-copy (predict: sleep, then spin 200 µs around the due time)"
+            }
             Mode::IoxEventRead => "iceoryx2 zero-copy (event) + read payload",
             Mode::Uds => "unix domain socket (copy)",
         }
@@ -85,6 +97,20 @@ pub struct RxArgs {
     endpoint: String,
     #[arg(long)]
     pin: bool,
+}
+
+/// `WaitStrategy::Predict`'s margin in the benchmark: above this VM's sleep-to-wake jitter.
+const PREDICT_MARGIN: Duration = Duration::from_micros(200);
+
+/// CPU seconds (user + system) this process has used.
+fn cpu_seconds() -> f64 {
+    // SAFETY: getrusage fills the zeroed struct we own.
+    unsafe {
+        let mut u: libc::rusage = std::mem::zeroed();
+        libc::getrusage(libc::RUSAGE_SELF, &mut u);
+        let t = |v: libc::timeval| v.tv_sec as f64 + v.tv_usec as f64 * 1e-6;
+        t(u.ru_utime) + t(u.ru_stime)
+    }
 }
 
 fn pin_to(cpu: usize) {
@@ -129,17 +155,31 @@ pub fn run(args: Args) -> Result<()> {
     for &size in &args.sizes {
         for mode in Mode::ALL {
             eprintln!("measuring {} for {} ...", mode.label(), stage(size));
-            let h = measure(&exe, &args, mode, size)
+            let (h, cpu) = measure(&exe, &args, mode, size)
                 .with_context(|| format!("{} at {}", mode.label(), stage(size)))?;
             let name = format!("{} | {}", stage(size), mode.label());
             all.merge_prefixed(&name, &h)?;
             let mut s = h.summaries().pop().context("no samples recorded")?;
             s.stage = name;
-            rows.push((size, mode, s));
+            rows.push((size, mode, s, cpu));
         }
     }
     let summaries: Vec<_> = rows.iter().map(|r| r.2.clone()).collect();
     let table = render_table(&summaries);
+    // The consumer's CPU while it waits: what each wake-up strategy costs.
+    let mut cpu_table = String::from(
+        "| size | case | consumer CPU (share of one core) | p50 µs | p99 µs |\n\
+         |---|---|---|---|---|\n",
+    );
+    for (_, _, s, cpu) in &rows {
+        cpu_table.push_str(&format!(
+            "| {} | {:.1} % | {:.1} | {:.1} |\n",
+            s.stage,
+            cpu * 100.0,
+            s.p50_ns as f64 / 1e3,
+            s.p99_ns as f64 / 1e3
+        ));
+    }
     let mut ratios = String::new();
     for &size in &args.sizes {
         let p = |m: Mode| {
@@ -159,10 +199,12 @@ pub fn run(args: Args) -> Result<()> {
         }
     }
     let cmd = std::env::args().collect::<Vec<_>>().join(" ");
-    println!("{table}\n{ratios}\nreproduce: {cmd}");
+    println!("{table}\n{cpu_table}\n{ratios}\nreproduce: {cmd}");
     if let Some(dir) = &args.out {
         let md = format!(
-            "```\n{table}```\n\n{ratios}\nsamples per case: {} (+{} warm-up), gap {} µs, pinned: {}\n",
+            "```\n{table}```\n\n{cpu_table}\n{ratios}\nsamples per case: {} (+{} warm-up), gap {} µs, \
+             pinned: {}; CPU = the consumer's user + system time over its measured samples' wall \
+             time\n",
             args.samples, args.warmup, args.gap_us, args.pin
         );
         write_atomic(&dir.join("transport.md"), md.as_bytes())?;
@@ -180,7 +222,12 @@ pub fn run(args: Args) -> Result<()> {
 }
 
 /// Runs one case: spawn the receiver, produce, collect its histogram.
-fn measure(exe: &std::path::Path, args: &Args, mode: Mode, size: usize) -> Result<Histograms> {
+fn measure(
+    exe: &std::path::Path,
+    args: &Args,
+    mode: Mode,
+    size: usize,
+) -> Result<(Histograms, f64)> {
     let endpoint = match mode {
         Mode::Uds => std::env::temp_dir()
             .join(format!("r3dp-perf-{}-{size}.sock", std::process::id()))
@@ -218,10 +265,14 @@ fn measure(exe: &std::path::Path, args: &Args, mode: Mode, size: usize) -> Resul
         Some(l) => produce_uds(l, size, total, gap),
         None => produce_iox(&endpoint, size, total, gap),
     };
-    let mut out = String::new();
-    BufReader::new(child.stdout.take().expect("piped"))
+    let (mut out, mut cpu) = (String::new(), String::new());
+    let mut lines = BufReader::new(child.stdout.take().expect("piped"));
+    lines
         .read_line(&mut out)
         .context("reading the receiver's histogram")?;
+    lines
+        .read_line(&mut cpu)
+        .context("reading the receiver's CPU use")?;
     let status = child.wait()?;
     if mode == Mode::Uds {
         let _ = std::fs::remove_file(&endpoint);
@@ -230,7 +281,11 @@ fn measure(exe: &std::path::Path, args: &Args, mode: Mode, size: usize) -> Resul
     if !status.success() {
         bail!("receiver exited with {status}");
     }
-    Ok(Histograms::from_json(out.trim())?)
+    let cpu: f64 = cpu
+        .trim()
+        .parse()
+        .with_context(|| format!("the receiver's CPU fraction {cpu:?}"))?;
+    Ok((Histograms::from_json(out.trim())?, cpu))
 }
 
 fn produce_iox(ns: &str, size: usize, total: usize, gap: Duration) -> Result<()> {
@@ -286,7 +341,12 @@ pub fn rx(a: RxArgs) -> Result<()> {
         pin_to(1);
     }
     let mut h = Histograms::new();
+    // CPU and wall time from the first measured sample on.
+    let mut from: Option<(f64, std::time::Instant)> = None;
     let mut record = |i: usize, t_send: u64, now: u64| {
+        if i + 1 == a.warmup.max(1) {
+            from = Some((cpu_seconds(), std::time::Instant::now()));
+        }
         if i >= a.warmup {
             h.record_ns("one-way", now.saturating_sub(t_send));
         }
@@ -308,8 +368,12 @@ pub fn rx(a: RxArgs) -> Result<()> {
                 .delivery(Delivery::Lossless { depth: 4 })
                 .max_subscribers(1);
             let mut sub = tp.subscriber::<TensorHeader>(Stream::Fused, ReadMode::Queue, opts)?;
-            if mode == Mode::IoxPoll {
-                sub.set_wait_strategy(WaitStrategy::BusyPoll);
+            match mode {
+                Mode::IoxPoll => sub.set_wait_strategy(WaitStrategy::BusyPoll),
+                Mode::IoxPredict => sub.set_wait_strategy(WaitStrategy::Predict {
+                    margin: PREDICT_MARGIN,
+                }),
+                _ => {}
             }
             let mut sink = 0u64;
             for i in 0..a.count {
@@ -325,6 +389,10 @@ pub fn rx(a: RxArgs) -> Result<()> {
             std::hint::black_box(sink);
         }
     }
+    let cpu = from.map_or(0.0, |(c0, t0)| {
+        (cpu_seconds() - c0) / t0.elapsed().as_secs_f64().max(1e-9)
+    });
     println!("{}", h.to_json());
+    println!("{cpu:.4}");
     Ok(())
 }

@@ -16,6 +16,10 @@ const MAX_PROPRIO: u32 = 1024;
 /// a first start.
 pub const GENERATION_ENV: &str = "R3DP_GENERATION";
 
+/// Set by the supervisor for a node with `realtime = true`: the SCHED_FIFO priority (1–99) the
+/// service runs at, its memory locked (`mlockall`).
+pub const REALTIME_ENV: &str = "R3DP_REALTIME_PRIORITY";
+
 /// Frame ids of one camera start (a *generation*) occupy their own block of 2³² ids: the camera's
 /// `n`-th start numbers its frames from `n · 2³²`. Every stage keys state on frame ids (the fast
 /// encoder's key frame, the fuser's pending frames, the camera's chunks, the recorder and replay

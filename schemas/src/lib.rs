@@ -37,8 +37,8 @@ mod tensor;
 
 pub use action::ActionChunkHeader;
 pub use frame::{
-    FrameHeader, GENERATION_ENV, GENERATION_FRAMES, MAX_VIEWS, PixelFormat, first_frame_id,
-    frame_generation,
+    FrameHeader, GENERATION_ENV, GENERATION_FRAMES, MAX_VIEWS, PixelFormat, REALTIME_ENV,
+    first_frame_id, frame_generation,
 };
 pub use streams::{Delivery, MAX_NAMESPACE_LEN, Namespace, Stream};
 pub use tensor::{

@@ -636,3 +636,38 @@ fn fuzz_safetensors_checkpoints_through_the_tfpnet_loader() {
         },
     );
 }
+
+/// `r3dp vggt run --images FILE`: a valid two-frame file with header lies (shapes, offsets,
+/// dtypes) and byte mutations, read by candle's safetensors reader and checked by the same function
+/// the command uses. A case passes with a clean error or with images the model can take.
+#[test]
+fn fuzz_images_for_vggt_run() {
+    let images = candle_core::Tensor::zeros(
+        (2, 3, 14, 28),
+        candle_core::DType::F32,
+        &candle_core::Device::Cpu,
+    )
+    .unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("images.safetensors");
+    candle_core::safetensors::save(
+        &std::collections::HashMap::from([("images".to_string(), images)]),
+        &path,
+    )
+    .unwrap();
+    let base = std::fs::read(&path).unwrap();
+    fuzz("vggt-images", prop::collection::vec(lie(), 1..4), |lies| {
+        let b = lie_about(&base, &lies);
+        let Ok(tensors) = candle_core::safetensors::load_buffer(&b, &candle_core::Device::Cpu)
+        else {
+            return Ok(());
+        };
+        if let Ok(t) = r3dp_models::vggt::images::take_images(tensors) {
+            let d = t.dims();
+            prop_assert!(d.len() == 4 && d[0] > 0 && d[1] == 3);
+            prop_assert!(d[2] % 14 == 0 && d[3] % 14 == 0 && d[2] > 0 && d[3] > 0);
+            prop_assert_eq!(t.dtype(), candle_core::DType::F32);
+        }
+        Ok(())
+    });
+}

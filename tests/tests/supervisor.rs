@@ -151,6 +151,62 @@ fn past_max_restarts_the_supervisor_stops_everything_and_says_why() {
     assert_eq!(row(&r.stdout, "fuser").0, 2);
 }
 
+/// A slow encoder that fails at every start, marked `required = false` (as the default config
+/// marks it): restarted with back-off up to `max_restarts`, then given up with the reason printed,
+/// while the fast path runs on without key frames and the run ends normally (#19).
+#[test]
+fn a_slow_encoder_failing_at_every_start_is_given_up_and_the_fast_path_runs_on() {
+    let _one = r3dp_tests::one_pipeline();
+    let dir = tempfile::tempdir().unwrap();
+    let ns = Namespace::unique("sup-optional");
+    let text = config(
+        &ns,
+        &dir.path().join("out"),
+        14.0,
+        &[
+            ("slow-encoder", "args = [\"--fault-fail-start\"]"),
+            (
+                "slow-encoder",
+                "restart_delay = 0.1\nmax_restarts = 2\nrequired = false",
+            ),
+        ],
+    );
+    let r = up(&text, dir.path());
+    r.expect_code(0);
+    for needle in [
+        "slow-encoder: given up, the pipeline goes on without it (required = false): slow-encoder \
+         failed 3 times within restart_window",
+        "fault injection: failing at start-up",
+        "slow-encoder: given up, the run went on without it",
+    ] {
+        assert!(
+            r.stdout.contains(needle),
+            "{needle:?} missing:\n{}",
+            r.stdout
+        );
+    }
+    // Back-off between the starts: 0.1 s, then 0.2 s.
+    assert!(
+        r.stderr.contains("delay_s=0.1") && r.stderr.contains("delay_s=0.2"),
+        "{}",
+        r.stderr
+    );
+    assert_eq!(row(&r.stdout, "slow-encoder").0, 2);
+    // The fast path ran on: the fast encoder waits 5 s for an episode's first S3DF, then goes on
+    // (~90 frames at 10 Hz in the 9 s left; the bound only rules out a stalled fast path).
+    let (_, chunks) = row(&r.stdout, "policy");
+    assert!(
+        chunks >= 10,
+        "policy produced {chunks} chunks:\n{}",
+        r.stdout
+    );
+    assert!(
+        Transport::leftovers(&ns).is_empty(),
+        "{:?}",
+        Transport::leftovers(&ns)
+    );
+}
+
 /// A crashed camera comes back numbering its frames after its last start's (the supervisor passes
 /// the start count, `R3DP_GENERATION`), so the fast encoder sees each restart as new frames — and
 /// rebases on them — instead of old ids (#19).

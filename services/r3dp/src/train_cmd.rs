@@ -145,6 +145,7 @@ pub fn train_policy(a: TrainPolicyArgs) -> Result<i32> {
 #[derive(clap::Args)]
 pub struct EvalPolicyArgs {
     /// Exported policy weights (`<run>/weights.safetensors` or a shipped file, with its `.json`).
+    /// With --live: the bundle to run, instead of the config's (its teacher and TFPNet beside it).
     #[arg(long, required_unless_present = "live")]
     checkpoint: Option<PathBuf>,
     /// The task to run (the policy's own).
@@ -156,7 +157,8 @@ pub struct EvalPolicyArgs {
     /// The first episode seed (the seeds must not overlap the training episodes').
     #[arg(long, required_unless_present = "live")]
     seed_start: Option<u64>,
-    /// R3DP: policy inferences per key frame (default: the τ it was trained with).
+    /// R3DP: policy inferences per key frame (default: the τ it was trained with; with --live:
+    /// the config's).
     #[arg(long)]
     tau: Option<u64>,
     /// Write eval_info.json, the table (eval.md) and the GIF here (with --live: the run's output
@@ -172,7 +174,7 @@ pub struct EvalPolicyArgs {
     /// Through the five services instead of in process: a pipeline config with a bundle (e.g.
     /// configs/default.toml), run until `--episodes` have finished; the episodes' seeds are
     /// the config's `sim_seed` onwards. Prints the success rate next to the latency table.
-    #[arg(long, conflicts_with_all = ["checkpoint", "task", "seed_start", "tau"])]
+    #[arg(long, conflicts_with_all = ["task", "seed_start"])]
     live: Option<PathBuf>,
     /// With --live: the mode, overriding the config's (`lockstep`: deterministic, simulated time).
     #[arg(long, value_enum, requires = "live")]
@@ -182,7 +184,16 @@ pub struct EvalPolicyArgs {
 /// `r3dp eval policy`. Returns the exit code (2: bad flags or seeds).
 pub fn eval_policy(a: EvalPolicyArgs) -> Result<i32> {
     if let Some(config) = &a.live {
-        return crate::up_cmd::eval_live(config, a.episodes as u64, a.mode, a.out.clone());
+        return crate::up_cmd::eval_live(
+            config,
+            a.episodes as u64,
+            crate::up_cmd::LiveOverrides {
+                mode: a.mode,
+                tau: a.tau,
+                bundle: a.checkpoint.clone(),
+                out: a.out.clone(),
+            },
+        );
     }
     let (Some(checkpoint), Some(task), Some(seed_start)) = (&a.checkpoint, &a.task, a.seed_start)
     else {

@@ -87,24 +87,38 @@ pub fn up(a: UpArgs) -> Result<i32> {
     finish(&config, &run)
 }
 
+/// What `r3dp eval policy --live` may override in the config: mode, τ, the bundle and the output
+/// folder (the naive row runs the DP+VGGT+MVFF bundle with `--mode inline --tau 1`).
+pub struct LiveOverrides {
+    pub mode: Option<r3dp_settings::Mode>,
+    pub tau: Option<u64>,
+    pub bundle: Option<PathBuf>,
+    pub out: Option<PathBuf>,
+}
+
 /// `r3dp eval policy --live CONFIG --episodes N`: the config's bundle in closed loop through the
 /// five services until `episodes` simulator episodes have finished (seeds `sim_seed` onwards, refused
 /// where they overlap the policy's training episodes); returns the exit code.
-pub fn eval_live(
-    file: &std::path::Path,
-    episodes: u64,
-    mode: Option<r3dp_settings::Mode>,
-    out: Option<PathBuf>,
-) -> Result<i32> {
+pub fn eval_live(file: &std::path::Path, episodes: u64, o: LiveOverrides) -> Result<i32> {
     let overrides = Overrides {
-        mode,
-        out,
+        mode: o.mode,
+        tau: o.tau,
+        out: o.out,
         duration: Some(0.0),
         ..Overrides::default()
     };
     let Some(mut config) = load(Some(file), &overrides) else {
         return Ok(USAGE);
     };
+    if let Some(b) = &o.bundle {
+        match std::fs::canonicalize(b) {
+            Ok(b) => config.pipeline.models.bundle = Some(b),
+            Err(e) => {
+                eprintln!("error: --checkpoint {}: {e}", b.display());
+                return Ok(USAGE);
+            }
+        }
+    }
     let p = config.pipeline.clone();
     let bundle = match r3dp_pipeline::bundle::check(&p) {
         Ok(Some(b)) => b,

@@ -1,7 +1,7 @@
 //! `r3dp vggt run`: VGGT on a stack of images, writing every aggregator layer (teacher features for
 //! TFPNet), the backbone's patch tokens, depth and confidence.
 
-use anyhow::{Context, Result, bail, ensure};
+use anyhow::{Context, Result};
 use candle_core::{DType, Device, Tensor};
 use r3dp_models::checkpoint;
 use r3dp_models::vggt::{Config, PATCH_START_IDX, Vggt};
@@ -46,56 +46,11 @@ pub struct RunArgs {
 }
 
 fn read_images(path: &Path) -> Result<Tensor> {
-    let mut t = candle_core::safetensors::load(path, &Device::Cpu)
+    let t = candle_core::safetensors::load(path, &Device::Cpu)
         .with_context(|| format!("reading {}", path.display()))?;
-    let keys: Vec<String> = t.keys().cloned().collect();
-    let Some(images) = t.remove("images") else {
-        bail!(
-            "{}: no tensor `images` (found: {})",
-            path.display(),
-            if keys.is_empty() {
-                "none".into()
-            } else {
-                keys.join(", ")
-            }
-        );
-    };
-    let dims = images.dims().to_vec();
-    ensure!(
-        dims.len() == 4,
-        "{}: `images` has shape {dims:?}, expected [S, 3, H, W]",
-        path.display()
-    );
-    ensure!(
-        dims[1] == 3,
-        "{}: `images` has {} channels, expected 3 (RGB)",
-        path.display(),
-        dims[1]
-    );
-    ensure!(
-        dims[2] > 0 && dims[3] > 0 && dims[2] % 14 == 0 && dims[3] % 14 == 0,
-        "{}: image size {}×{} (H×W) is not a multiple of 14 in both sides (e.g. 126×224 or 168×308)",
-        path.display(),
-        dims[2],
-        dims[3]
-    );
-    ensure!(
-        images.dtype() == DType::F32,
-        "{}: `images` is {:?}, expected f32",
-        path.display(),
-        images.dtype()
-    );
-    let v = images.flatten_all()?.to_vec1::<f32>()?;
-    if let Some(i) = v.iter().position(|x| !x.is_finite()) {
-        bail!(
-            "{}: `images` holds a non-finite value ({}) at flat index {i}",
-            path.display(),
-            v[i]
-        );
-    }
-    let (lo, hi) = v
-        .iter()
-        .fold((f32::MAX, f32::MIN), |(a, b), &x| (a.min(x), b.max(x)));
+    let images = r3dp_models::vggt::images::take_images(t)
+        .map_err(|why| anyhow::anyhow!("{}: {why}", path.display()))?;
+    let (lo, hi) = r3dp_models::vggt::images::value_range(&images);
     if lo < 0.0 || hi > 1.0 {
         tracing::warn!(
             min = lo,

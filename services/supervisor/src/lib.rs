@@ -66,6 +66,11 @@ pub fn report(config: &Config, run: &RunReport) -> Result<String, r3dp_telemetry
             get(|h| h.dropped)
         );
     }
+    for n in run.nodes.iter().filter(|n| n.given_up.is_some()) {
+        let why = n.given_up.as_deref().unwrap_or_default();
+        let first = why.lines().next().unwrap_or_default();
+        let _ = writeln!(s, "{}: given up, the run went on without it: {first}", n.id);
+    }
     // Closed-loop outcomes of a simulator camera, next to the latency table (this run's only).
     let _ = std::fs::remove_file(out.join(r3dp_telemetry::episodes::FILE));
     for n in &config.nodes {

@@ -59,6 +59,9 @@ pub enum Outcome {
 pub struct NodeReport {
     pub id: String,
     pub restarts: u32,
+    /// Why the supervisor stopped restarting it, for a node the run goes on without
+    /// (`required = false`).
+    pub given_up: Option<String>,
     /// Last heartbeat (absent if it never wrote one).
     pub heartbeat: Option<Heartbeat>,
 }
@@ -95,6 +98,8 @@ struct Service {
     /// Failure times inside the restart window.
     failures: VecDeque<Instant>,
     restarts: u32,
+    /// Set when a node the run can do without was given up (its state is then `Finished`).
+    given_up: Option<String>,
     tail: Arc<Mutex<VecDeque<String>>>,
     /// The threads copying the child's stdout and stderr into its log.
     readers: Vec<std::thread::JoinHandle<()>>,
@@ -130,9 +135,13 @@ impl Service {
             .envs(&self.node.env)
             // Starts before this one: a restarted camera numbers its frames after the last start's.
             .env(r3dp_schemas::GENERATION_ENV, self.generation.to_string())
+            .env_remove(r3dp_schemas::REALTIME_ENV)
             .stdin(Stdio::null())
             .stdout(Stdio::piped())
             .stderr(Stdio::piped());
+        if let Some(prio) = self.node.realtime {
+            cmd.env(r3dp_schemas::REALTIME_ENV, prio.to_string());
+        }
         let affinity = self.node.cpu_affinity.clone();
         // SAFETY: only async-signal-safe libc calls between fork and exec.
         unsafe {
@@ -252,6 +261,7 @@ impl Supervisor {
                 state: State::Finished,
                 failures: VecDeque::new(),
                 restarts: 0,
+                given_up: None,
                 tail: Arc::new(Mutex::new(VecDeque::new())),
                 readers: Vec::new(),
             })
@@ -296,6 +306,7 @@ impl Supervisor {
                 .map(|s| NodeReport {
                     id: s.node.id.clone(),
                     restarts: s.restarts,
+                    given_up: s.given_up.clone(),
                     heartbeat: s.heartbeat(),
                 })
                 .collect(),
@@ -313,32 +324,56 @@ impl Supervisor {
                     return Ok(Some(Outcome::Interrupted));
                 }
                 self.drain_lines(POLL);
+                let required = self.config.required(&self.services[i].node);
                 let s = &mut self.services[i];
-                match s.state {
+                let how = match s.state {
                     State::Running { .. } => break,
                     State::Starting { since } if since.elapsed() > timeout => {
-                        return Ok(Some(Outcome::Failed(format!(
-                            "{} did not signal ready within {:.0} s; its last lines:{}",
-                            s.node.id,
-                            timeout.as_secs_f64(),
-                            s.last_lines()
-                        ))));
+                        s.signal(libc::SIGKILL);
+                        if let Some(c) = s.child.as_mut() {
+                            let _ = c.wait();
+                        }
+                        format!("did not signal ready within {:.0} s", timeout.as_secs_f64())
                     }
-                    _ => {}
-                }
-                if let Some(status) = s.child.as_mut().and_then(|c| c.try_wait().ok().flatten()) {
-                    // Let the reader threads catch the last lines.
-                    std::thread::sleep(Duration::from_millis(100));
+                    _ => match s.child.as_mut().and_then(|c| c.try_wait().ok().flatten()) {
+                        Some(status) => {
+                            // Let the reader threads catch the last lines.
+                            std::thread::sleep(Duration::from_millis(100));
+                            format!("exited during start-up ({})", describe(status))
+                        }
+                        None => continue,
+                    },
+                };
+                if required {
                     return Ok(Some(Outcome::Failed(format!(
-                        "{} exited during start-up ({}); its last lines:{}",
+                        "{} {how}; its last lines:{}",
                         s.node.id,
-                        describe(status),
                         s.last_lines()
                     ))));
                 }
+                // The run can do without it: restart it by its policy while the others start.
+                if let Some(why) = self.failed(i, how) {
+                    return Ok(Some(Outcome::Failed(why)));
+                }
+                break;
             }
         }
-        println!("all {} services ready", self.services.len());
+        let waiting: Vec<&str> = self
+            .services
+            .iter()
+            .filter(|s| !matches!(s.state, State::Running { .. }))
+            .map(|s| s.node.id.as_str())
+            .collect();
+        if waiting.is_empty() {
+            println!("all {} services ready", self.services.len());
+        } else {
+            println!(
+                "{} of {} services ready; going on without (required = false, restarted by its policy): {}",
+                self.services.len() - waiting.len(),
+                self.services.len(),
+                waiting.join(", ")
+            );
+        }
         Ok(None)
     }
 
@@ -439,15 +474,21 @@ impl Supervisor {
     }
 
     fn failed(&mut self, i: usize, how: String) -> Option<String> {
+        let required = self.config.required(&self.services[i].node);
         let s = &mut self.services[i];
         s.child = None;
         let n = &s.node;
         if n.restart_policy == RestartPolicy::Never {
-            return Some(format!(
+            let why = format!(
                 "{} stopped ({how}) and its restart_policy is never; its last lines:{}",
                 n.id,
                 s.last_lines()
-            ));
+            );
+            return if required {
+                Some(why)
+            } else {
+                self.give_up(i, why)
+            };
         }
         let now = Instant::now();
         while s
@@ -460,14 +501,19 @@ impl Supervisor {
         s.failures.push_back(now);
         let count = s.failures.len() as u32;
         if count > n.max_restarts {
-            return Some(format!(
+            let why = format!(
                 "{} failed {count} times within restart_window = {:.0} s ({how}), more than \
                  max_restarts = {}; its last lines:{}",
                 n.id,
                 n.restart_window.as_secs_f64(),
                 n.max_restarts,
                 s.last_lines()
-            ));
+            );
+            return if required {
+                Some(why)
+            } else {
+                self.give_up(i, why)
+            };
         }
         // Doubling, in f64 and capped before it becomes a Duration (`mul_f64` panics on overflow
         // after enough failures).
@@ -481,6 +527,20 @@ impl Supervisor {
             "restarting after back-off"
         );
         s.state = State::Backoff { until: now + delay };
+        None
+    }
+
+    /// Stops restarting service `i`, which the run can do without (`required = false`); says why on
+    /// stdout, beside the end-of-run report, and in the log.
+    fn give_up(&mut self, i: usize, why: String) -> Option<String> {
+        let s = &mut self.services[i];
+        tracing::error!(node = %s.node.id, "given up; the pipeline goes on without it");
+        println!(
+            "{}: given up, the pipeline goes on without it (required = false): {why}",
+            s.node.id
+        );
+        s.state = State::Finished;
+        s.given_up = Some(why);
         None
     }
 

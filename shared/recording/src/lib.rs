@@ -187,20 +187,27 @@ impl Writer {
     }
 
     /// Writes the summary, syncs and renames the file into place.
+    /// On any failure (a full disk while the summary is written, say) the partial file is removed.
     pub fn finish(mut self) -> Result<PathBuf> {
         let mut inner = self.inner.take().expect("finish called once");
-        inner.finish().map_err(|e| self.err(e))?;
-        let io = |source| Error::Io {
-            path: self.partial.clone(),
-            source,
-        };
-        let mut buf = inner.into_inner();
-        buf.flush().map_err(io)?;
-        let file = buf.into_inner().map_err(|e| io(e.into_error()))?;
-        file.sync_all().map_err(io)?;
-        drop(file);
-        std::fs::rename(&self.partial, &self.dest).map_err(io)?;
-        Ok(self.dest.clone())
+        let result = (|| {
+            inner.finish().map_err(|e| self.err(e))?;
+            let io = |source| Error::Io {
+                path: self.partial.clone(),
+                source,
+            };
+            let mut buf = inner.into_inner();
+            buf.flush().map_err(io)?;
+            let file = buf.into_inner().map_err(|e| io(e.into_error()))?;
+            file.sync_all().map_err(io)?;
+            drop(file);
+            std::fs::rename(&self.partial, &self.dest).map_err(io)?;
+            Ok(self.dest.clone())
+        })();
+        if result.is_err() {
+            let _ = std::fs::remove_file(&self.partial);
+        }
+        result
     }
 }
 

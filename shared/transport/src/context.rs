@@ -260,7 +260,8 @@ impl Transport {
         cleaned
     }
 
-    /// A publisher on `stream`.
+    /// A publisher on `stream`. Its shared-memory segment is reserved in full here: where `/dev/shm`
+    /// is too small, this fails with [`Error::ShmTooSmall`] instead of a SIGBUS later.
     pub fn publisher<H: WireHeader>(
         &self,
         stream: Stream,
@@ -269,8 +270,10 @@ impl Transport {
         let name = self.namespace.service_name(stream);
         let delivery = opts.delivery.unwrap_or(stream.realtime_delivery());
         let (pubsub, event) = self.open_services::<H>(&name, delivery, opts.max_subscribers)?;
-        Publisher::create(
-            name,
+        let prefix = Self::shm_prefix(&self.namespace);
+        let before = crate::shm::data_segments(&prefix);
+        let publisher = Publisher::create(
+            name.clone(),
             pubsub,
             event,
             delivery,
@@ -279,7 +282,10 @@ impl Transport {
                 self.node
                     .blocking_cleanup_dead_nodes(std::time::Duration::from_millis(500));
             },
-        )
+        )?;
+        // Now, not at the first chunk written past the room (a SIGBUS): see `shm`.
+        crate::shm::reserve_new(&name, &prefix, &before)?;
+        Ok(publisher)
     }
 
     /// A subscriber on `stream`, reading every sample in order or only the newest.

@@ -47,6 +47,27 @@ pub enum Error {
         /// The service's header size.
         found_size: usize,
     },
+    /// `/dev/shm` has no room for a new publisher's segment (see the `shm` module: without the
+    /// reservation this would have been a SIGBUS at the first chunk written past the room).
+    #[error(
+        "service {service:?}: /dev/shm is too small for this stream: its shared-memory segment \
+         needs {:.1} MiB and {:.1} MiB are free (segment {segment}). Give /dev/shm more room (e.g. \
+         `docker run --shm-size=256m`, or remount it larger) or run smaller frames",
+        mib(.needed), mib(.free)
+    )]
+    ShmTooSmall {
+        /// iceoryx2 service name.
+        service: String,
+        /// The segment's file.
+        segment: String,
+        /// Bytes the segment needs.
+        needed: u64,
+        /// Bytes free in `/dev/shm` before the reservation.
+        free: u64,
+        /// What `posix_fallocate` said.
+        #[source]
+        source: std::io::Error,
+    },
     /// A loan asked for more bytes than the publisher was created for.
     #[error("service {service:?}: loan of {requested} bytes exceeds the port's maximum of {max}")]
     LoanTooLarge {
@@ -98,6 +119,10 @@ pub enum Error {
     /// Installing the signal handlers failed.
     #[error("cannot install SIGINT/SIGTERM handlers")]
     Signal(#[source] std::io::Error),
+}
+
+fn mib(bytes: &u64) -> f64 {
+    *bytes as f64 / (1u64 << 20) as f64
 }
 
 impl Error {

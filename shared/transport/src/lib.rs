@@ -38,6 +38,7 @@ mod context;
 mod error;
 pub mod pattern;
 mod publisher;
+mod shm;
 pub mod shutdown;
 mod subscriber;
 mod wait;

@@ -80,6 +80,10 @@ pub struct Subscriber<H: WireHeader> {
     strategy: WaitStrategy,
     stats: SubscriberStats,
     last: Option<(u128, u64)>,
+    /// When `wait_next` last returned a sample, and the mean interval between those returns
+    /// ([`WaitStrategy::Predict`]).
+    arrived: Option<Instant>,
+    interval: Option<Duration>,
     _pubsub: publish_subscribe::PortFactory<ipc::Service, [Block], H>,
     _event: event::PortFactory<ipc::Service>,
 }
@@ -118,6 +122,8 @@ impl<H: WireHeader> Subscriber<H> {
             strategy: WaitStrategy::Event,
             stats: SubscriberStats::default(),
             last: None,
+            arrived: None,
+            interval: None,
             _pubsub: pubsub,
             _event: event,
         })
@@ -226,6 +232,16 @@ impl<H: WireHeader> Subscriber<H> {
         let deadline = Instant::now() + timeout;
         loop {
             if let Some(r) = self.try_next()? {
+                let now = Instant::now();
+                if let Some(prev) = self.arrived {
+                    let gap = now - prev;
+                    // A gap far off the mean (a pause, a restart, a queued burst) starts it over.
+                    self.interval = match self.interval {
+                        Some(i) if gap > i * 3 || gap * 3 < i => None,
+                        i => Some(i.map_or(gap, |i| (i * 7 + gap) / 8)),
+                    };
+                }
+                self.arrived = Some(now);
                 return Ok(Some(r));
             }
             let now = Instant::now();
@@ -233,21 +249,36 @@ impl<H: WireHeader> Subscriber<H> {
                 return Ok(None);
             }
             let slice = (deadline - now).min(shutdown::POLL_SLICE);
-            match self.strategy {
-                WaitStrategy::Event => match self.listener.timed_wait(|_| {}, slice) {
-                    // A signal interrupted the wait: loop, and the shutdown check decides.
-                    Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
-                    Err(e) => return Err(Error::io(&self.service, "wait", e)),
-                },
-                WaitStrategy::BusyPoll => {
-                    let until = Instant::now() + slice;
-                    while !self.has_pending() && Instant::now() < until {
-                        std::hint::spin_loop();
-                    }
-                    // Keep the listener's queue from filling while we do not sleep on it.
-                    let _ = self.listener.try_wait(|_| {});
+            let due = self.arrived.zip(self.interval).map(|(a, i)| a + i);
+            match (self.strategy, due) {
+                (WaitStrategy::BusyPoll, _) => self.spin(now + slice),
+                (WaitStrategy::Predict { margin }, Some(due)) if now + margin < due => {
+                    // Asleep until just before the sample is due (or its event, if it is early).
+                    self.sleep((due - margin - now).min(slice))?;
                 }
+                (WaitStrategy::Predict { margin }, Some(due)) if now < due + margin => {
+                    self.spin((due + margin).min(now + slice));
+                }
+                _ => self.sleep(slice)?,
             }
         }
+    }
+
+    /// Sleeps on the publisher's event for up to `d`.
+    fn sleep(&self, d: Duration) -> Result<()> {
+        match self.listener.timed_wait(|_| {}, d) {
+            // A signal interrupted the wait: the caller loops, and its shutdown check decides.
+            Ok(_) | Err(ListenerWaitError::InterruptSignal) => Ok(()),
+            Err(e) => Err(Error::io(&self.service, "wait", e)),
+        }
+    }
+
+    /// Spins on the buffer until a sample is there or `until`.
+    fn spin(&self, until: Instant) {
+        while !self.has_pending() && Instant::now() < until {
+            std::hint::spin_loop();
+        }
+        // Keep the listener's queue from filling while we do not sleep on it.
+        let _ = self.listener.try_wait(|_| {});
     }
 }

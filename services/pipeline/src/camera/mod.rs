@@ -210,11 +210,12 @@ pub fn run(a: CameraArgs) -> Result<()> {
         Stream::Frames,
         PortOptions::new(bytes).delivery(p.delivery(Stream::Frames)),
     )?;
-    let actions = tp.subscriber::<ActionChunkHeader>(
+    let mut actions = tp.subscriber::<ActionChunkHeader>(
         Stream::Actions,
         ReadMode::Queue,
         PortOptions::default().delivery(p.delivery(Stream::Actions)),
     )?;
+    actions.set_wait_strategy(s.wait);
     let readers = a.wait_subscribers.unwrap_or(default_readers(p.mode));
     ensure!(
         frames.wait_for_subscribers(readers, Duration::from_secs(120))?,

@@ -57,6 +57,15 @@ pub struct Node {
     pub max_restart_delay: Duration,
     pub restart_window: Duration,
     pub health_check_timeout: Duration,
+    /// Whether the pipeline stops when this node cannot be kept running. `required = false` lets a
+    /// realtime pipeline go on without it — the slow encoder: the fast path runs on its last S3DF,
+    /// or none — once it has failed more than `max_restarts` times (also at start-up), with the
+    /// reason printed. In lockstep and naive modes every stage's output is waited for, so every
+    /// node is required there ([`Config::required`]).
+    pub required: bool,
+    /// `realtime = true`: the SCHED_FIFO priority the service runs at, memory locked (its
+    /// `realtime_priority`, default 50); the service warns and runs on where the OS refuses.
+    pub realtime: Option<u8>,
 }
 
 /// A checked config: ready to launch.
@@ -181,6 +190,15 @@ fn check_nodes(
                 ));
             }
         }
+        if !(1..=99).contains(&n.realtime_priority) {
+            return Err(err(
+                &key("realtime_priority"),
+                format!(
+                    "{}: expected a SCHED_FIFO priority, 1 to 99",
+                    n.realtime_priority
+                ),
+            ));
+        }
         nodes.push(Node {
             id: id.clone(),
             binary,
@@ -195,6 +213,8 @@ fn check_nodes(
             max_restart_delay: Duration::from_secs_f64(n.max_restart_delay),
             restart_window: Duration::from_secs_f64(n.restart_window),
             health_check_timeout: Duration::from_secs_f64(n.health_check_timeout),
+            required: n.required,
+            realtime: n.realtime.then_some(n.realtime_priority as u8),
         });
     }
     for (i, n) in raw.iter().enumerate() {
@@ -326,10 +346,11 @@ impl Config {
             ]);
             if stage == Stage::Camera {
                 let frames = format!("{}/frames", node.id);
+                // A reader the run can do without is not waited for: it may never come up.
                 let readers = self
                     .nodes
                     .iter()
-                    .filter(|n| n.inputs.contains(&frames))
+                    .filter(|n| n.inputs.contains(&frames) && self.required(n))
                     .count()
                     + self.extra_frame_readers;
                 a.extend(["--wait-subscribers".into(), readers.to_string()]);
@@ -337,6 +358,12 @@ impl Config {
         }
         a.extend(node.args.iter().cloned());
         a
+    }
+
+    /// Whether the run must stop when `node` cannot be kept running: its `required`, except that
+    /// only the realtime mode can run without a stage.
+    pub fn required(&self, node: &Node) -> bool {
+        node.required || self.pipeline.mode != r3dp_settings::Mode::Realtime
     }
 
     /// The node's output folder (histograms, health file, logs).
@@ -407,6 +434,81 @@ inputs = ["fuser/fused"]
         c.with_random_weights();
         assert_eq!(c.pipeline.models.bundle, None);
         assert_eq!(c.pipeline.execution, r3dp_settings::Execution::Receding);
+    }
+
+    #[test]
+    fn a_node_the_run_can_do_without_is_optional_only_in_realtime_and_then_not_waited_for() {
+        let dir = tempfile::tempdir().unwrap();
+        let text = GOOD.replace(
+            "path = \"slow-encoder\"\n",
+            "path = \"slow-encoder\"\nrequired = false\n",
+        );
+        let mut c = parse("optional.toml", &text, &resolver(dir.path())).unwrap();
+        let slow = c.nodes.iter().find(|n| n.id == "slow").unwrap().clone();
+        assert!(!slow.required);
+        assert!(
+            c.nodes
+                .iter()
+                .filter(|n| n.id != "slow")
+                .all(|n| n.required)
+        );
+        let waits = |c: &Config| {
+            let args = c.command_args(c.nodes.last().unwrap()).join(" ");
+            args.rsplit(' ').next().unwrap().to_owned()
+        };
+        c.pipeline.mode = Mode::Realtime;
+        assert!(!c.required(&slow));
+        assert_eq!(
+            waits(&c),
+            "2",
+            "the camera must not wait for a reader that may never come"
+        );
+        for mode in [Mode::Lockstep, Mode::Naive] {
+            c.pipeline.mode = mode;
+            assert!(c.required(&slow), "{mode:?} waits for every stage");
+            assert_eq!(waits(&c), "3");
+        }
+        let bad = GOOD.replace(
+            "path = \"slow-encoder\"\n",
+            "path = \"slow-encoder\"\nrequired = \"no\"\n",
+        );
+        let e = parse("bad.toml", &bad, &resolver(dir.path())).unwrap_err();
+        assert!(e.to_string().contains("bool"), "{e}");
+    }
+
+    #[test]
+    fn a_realtime_node_gets_its_priority_and_a_priority_out_of_range_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let with = |extra: &str| {
+            GOOD.replace(
+                "path = \"fuser\"\n",
+                &format!("path = \"fuser\"\n{extra}\n"),
+            )
+        };
+        let c = parse("rt.toml", &with("realtime = true"), &resolver(dir.path())).unwrap();
+        let fuser = c.nodes.iter().find(|n| n.id == "fuser").unwrap();
+        assert_eq!(fuser.realtime, Some(50));
+        assert!(
+            c.nodes
+                .iter()
+                .filter(|n| n.id != "fuser")
+                .all(|n| n.realtime.is_none())
+        );
+        let c = parse(
+            "rt.toml",
+            &with("realtime = true\nrealtime_priority = 80"),
+            &resolver(dir.path()),
+        )
+        .unwrap();
+        assert_eq!(
+            c.nodes.iter().find(|n| n.id == "fuser").unwrap().realtime,
+            Some(80)
+        );
+        for bad in ["realtime_priority = 0", "realtime_priority = 100"] {
+            let e = parse("rt.toml", &with(bad), &resolver(dir.path())).unwrap_err();
+            assert_eq!(e.key, "nodes[3].realtime_priority", "{e}");
+            assert!(e.to_string().contains("1 to 99"), "{e}");
+        }
     }
 
     #[test]

@@ -48,6 +48,12 @@ pub(super) struct RawNode {
     pub restart_window: f64,
     #[serde(default = "default_health")]
     pub health_check_timeout: f64,
+    #[serde(default = "default_required")]
+    pub required: bool,
+    #[serde(default)]
+    pub realtime: bool,
+    #[serde(default = "default_realtime_priority")]
+    pub realtime_priority: i64,
 }
 
 fn default_policy() -> RestartPolicy {
@@ -64,6 +70,12 @@ fn default_max_restart_delay() -> f64 {
 }
 fn default_restart_window() -> f64 {
     60.0
+}
+fn default_realtime_priority() -> i64 {
+    50
+}
+fn default_required() -> bool {
+    true
 }
 fn default_health() -> f64 {
     5.0

@@ -9,6 +9,7 @@
 
 mod aggregator;
 mod dpt_head;
+pub mod images;
 
 pub use aggregator::{Aggregator, AggregatorOutput, PATCH_START_IDX};
 pub use dpt_head::DptHead;
