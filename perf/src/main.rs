@@ -13,6 +13,7 @@ mod memory;
 mod models;
 mod pipeline;
 mod plot;
+mod python_client;
 mod sim;
 mod train_step;
 mod transport;
@@ -43,6 +44,9 @@ enum Cmd {
     /// Fault recovery under `r3dp up`: `kill -9` and SIGSTOP of each service, then of the
     /// supervisor; time to ready, first output and a fresh action chunk, frames lost meanwhile.
     Faults(faults::Args),
+    /// One-way frame latency into the fast encoder: the Python client (`shared/python/`) against
+    /// the Rust camera, interleaved in rounds.
+    PythonClient(python_client::Args),
     /// Resident and shared memory of every service at start, after warm-up and after a long run.
     Memory(memory::Args),
     /// Simulator steps/s (physics + both views) and scripted-expert success rates.
@@ -91,6 +95,7 @@ fn main() {
         Cmd::Pipeline(a) => pipeline::run(a),
         Cmd::Memory(a) => memory::run(a),
         Cmd::Faults(a) => faults::run(a),
+        Cmd::PythonClient(a) => python_client::run(a),
         Cmd::Summary { files } => summary(&files),
         Cmd::TransportRx(a) => transport::rx(a),
     };

@@ -223,6 +223,7 @@ pub fn run(a: Args) -> Result<()> {
                     sim_seed: 0,
                     replay: Some(recording.clone()),
                     speed: 1.0,
+                    ..Camera::default()
                 }),
                 ..Overrides::default()
             })?;

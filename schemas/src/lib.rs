@@ -40,7 +40,7 @@ pub use frame::{
     FrameHeader, GENERATION_ENV, GENERATION_FRAMES, MAX_VIEWS, PixelFormat, REALTIME_ENV,
     first_frame_id, frame_generation,
 };
-pub use streams::{Delivery, MAX_NAMESPACE_LEN, Namespace, Stream};
+pub use streams::{DETERMINISTIC_DELIVERY, Delivery, MAX_NAMESPACE_LEN, Namespace, Stream};
 pub use tensor::{
     DType, MAX_RANK, MAX_STAGES, MAX_TAPS, NO_FRAME, Stage, TensorHeader, TensorKind,
 };

@@ -108,6 +108,16 @@ impl Stream {
         }
     }
 
+    /// Subscribers the stream's service admits. Frames: the slow encoder, fast encoder, fuser, a
+    /// recorder and one watcher (the camera node of an external source, or a probe); the others:
+    /// their consumer, a recorder and two spare (probes, clients).
+    pub fn max_subscribers(self) -> usize {
+        match self {
+            Stream::Frames => 5,
+            _ => 4,
+        }
+    }
+
     /// Delivery in realtime mode. Frames are a queue (the fast encoder must see every frame, but the
     /// camera must never block on a slow consumer, so overflow is counted as drops); S3DF is latest
     /// value (only the newest key frame matters); actions are lossless.
@@ -119,6 +129,9 @@ impl Stream {
         }
     }
 }
+
+/// Delivery of every stream in the deterministic modes (lockstep, naive): nothing is ever lost.
+pub const DETERMINISTIC_DELIVERY: Delivery = Delivery::Lossless { depth: 4 };
 
 /// How a stream treats a consumer that falls behind.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

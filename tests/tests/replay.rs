@@ -120,6 +120,7 @@ fn a_fresh_recording_with_full_tensors_replays_bit_exact() {
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", text(&o));
+    foxglove_channels_mirror_the_wire_channels(&session);
     let o = replay(&session, &[]);
     assert!(o.status.success(), "{}", text(&o));
     // Full tensors: a tolerance check passes with a zero tolerance too, and reports the stages.
@@ -194,4 +195,47 @@ fn truncated_or_corrupt_sessions_are_clear_errors() {
         "{}",
         text(&o)
     );
+}
+
+/// A session carries Foxglove's schemas beside the wire channels: one PNG per view per frame, K,
+/// proprio, and each action chunk as JSON whose values are the wire chunk's.
+fn foxglove_channels_mirror_the_wire_channels(session: &Path) {
+    let rec = r3dp_recording::Recording::read(session).unwrap();
+    let frames = rec.on("/frames").count();
+    let actions: Vec<_> = rec.on("/actions").collect();
+    assert!(frames > 0 && !actions.is_empty());
+    for view in ["head", "front"] {
+        let topic = format!("/camera/{view}/image");
+        let ch = rec
+            .channel(&topic)
+            .unwrap_or_else(|| panic!("{topic} missing"));
+        assert_eq!(
+            (ch.schema_name.as_str(), ch.schema_encoding.as_str()),
+            ("foxglove.CompressedImage", "jsonschema")
+        );
+        assert_eq!(rec.on(&topic).count(), frames, "{topic}");
+        let cal = format!("/camera/{view}/calibration");
+        assert_eq!(
+            rec.channel(&cal).unwrap().schema_name,
+            "foxglove.CameraCalibration"
+        );
+        let m: serde_json::Value = serde_json::from_slice(&rec.on(&topic).next().unwrap().data)
+            .expect("an image message is JSON");
+        assert_eq!(
+            (m["format"].as_str(), m["frame_id"].as_str()),
+            (Some("png"), Some(view))
+        );
+    }
+    let fox: Vec<_> = rec.on("/foxglove/actions").collect();
+    assert_eq!(fox.len(), actions.len());
+    let h = std::mem::size_of::<r3dp_schemas::ActionChunkHeader>();
+    let wire: Vec<f32> = actions[0].data[h..]
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect();
+    let j: serde_json::Value = serde_json::from_slice(&fox[0].data).unwrap();
+    let steps: Vec<Vec<f32>> = serde_json::from_value(j["steps"].clone()).unwrap();
+    let flat: Vec<f32> = steps.concat();
+    assert_eq!(flat, wire[..flat.len()].to_vec());
+    assert_eq!(rec.on("/foxglove/proprio").count(), frames);
 }

@@ -67,6 +67,7 @@ pub fn up(a: UpArgs) -> Result<i32> {
             Source::Sim => format!("simulator {}", p.camera.task),
             Source::Replay => "replay".into(),
             Source::Synthetic => "synthetic".into(),
+            Source::External => "external (frames from another process)".into(),
         },
         p.run_time().map_or("until Ctrl-C".into(), |d| format!(
             "{:.0} s",

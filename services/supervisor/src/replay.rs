@@ -64,6 +64,7 @@ pub fn replay_config(s: &Session, out: &Path, o: &Overrides) -> Result<Config, E
         sim_seed: 0,
         replay: Some(std::path::absolute(&s.path).unwrap_or_else(|_| s.path.clone())),
         speed: 0.0,
+        ..Camera::default()
     };
     c.apply(&config::Overrides {
         namespace: Some(r3dp_schemas::Namespace::unique("replay").to_string()),

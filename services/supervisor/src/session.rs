@@ -4,11 +4,14 @@
 //! `/s3df`, `/r3df`, `/fused`, `/actions`), each message the header bytes followed by the payload —
 //! or, for the large feature streams with `--record-digests`, by a [`Digest`] of it — plus a metadata
 //! record `r3dp.session` that embeds the pipeline config, as dora's `.drec` does, so a replay can
-//! rebuild the same pipeline.
+//! rebuild the same pipeline. Beside the wire channels, frames and actions are also written in
+//! Foxglove's schemas ([`r3dp_recording::foxglove`]: each view as PNG, K, proprio, action chunks), so
+//! a session opens in Foxglove with both camera views and the action plot.
 
-use r3dp_recording::{Recording, Schema, WIRE_ENCODING, Writer};
+use r3dp_recording::{Recording, Schema, WIRE_ENCODING, Writer, foxglove};
 use r3dp_schemas::{
-    ActionChunkHeader, Delivery, FrameHeader, Namespace, Stream, TensorHeader, WireHeader,
+    ActionChunkHeader, Delivery, FrameHeader, Namespace, PixelFormat, Stream, TensorHeader,
+    WireHeader,
 };
 use r3dp_transport::{PortOptions, ReadMode, Subscriber, Transport};
 use std::collections::BTreeMap;
@@ -93,6 +96,7 @@ fn put<H: WireHeader>(
     w: &mut Writer,
     (id, digest): (u16, bool),
     sub: &mut Subscriber<H>,
+    mut also: impl FnMut(&mut Writer, u64, &H, &[u8]) -> Result<(), Error>,
 ) -> Result<u64, Error> {
     let mut n = 0;
     while let Some(s) = sub.try_next()? {
@@ -102,10 +106,71 @@ fn put<H: WireHeader>(
         } else {
             msg.extend_from_slice(s.payload());
         }
-        w.write(id, r3dp_schemas::clock::monotonic_ns(), &msg)?;
+        let t = r3dp_schemas::clock::monotonic_ns();
+        w.write(id, t, &msg)?;
+        also(w, t, s.header(), s.payload())?;
         n += 1;
     }
     Ok(n)
+}
+
+/// Camera names for Foxglove: the simulator's two (head, front), else `view<i>`.
+fn view_names(views: u32) -> Vec<String> {
+    match views {
+        2 => vec!["head".into(), "front".into()],
+        n => (0..n).map(|i| format!("view{i}")).collect(),
+    }
+}
+
+/// The Foxglove view of a frame: each view as PNG, its K, the proprio values.
+fn foxglove_frame(
+    fox: &mut Option<foxglove::Channels>,
+    w: &mut Writer,
+    t: u64,
+    h: &FrameHeader,
+    payload: &[u8],
+) -> Result<(), Error> {
+    let fx = match fox {
+        Some(f) => f,
+        None => fox.insert(foxglove::Channels::add(w, &view_names(h.num_views), false)?),
+    };
+    let px = h.pixel_bytes();
+    let Some(pixels) = payload.get(..px) else {
+        return Ok(());
+    };
+    let planar: std::borrow::Cow<[u8]> = match PixelFormat::from_u32(h.pixel_format) {
+        Some(PixelFormat::Rgb8) => {
+            let plane = h.height as usize * h.width as usize;
+            let mut out = vec![0u8; px];
+            for (v, view) in pixels.chunks_exact(3 * plane).enumerate() {
+                for (i, rgb) in view.chunks_exact(3).enumerate() {
+                    for c in 0..3 {
+                        out[v * 3 * plane + c * plane + i] = rgb[c];
+                    }
+                }
+            }
+            out.into()
+        }
+        _ => pixels.into(),
+    };
+    let proprio: Vec<f32> = payload
+        .get(h.proprio_offset()..h.proprio_offset() + 4 * h.proprio_len as usize)
+        .unwrap_or(&[])
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect();
+    let views = (h.num_views as usize).min(r3dp_schemas::MAX_VIEWS);
+    fx.write_frame(
+        w,
+        t,
+        h.frame_id,
+        h.width,
+        h.height,
+        &planar,
+        &h.intrinsics[..views],
+        &proprio,
+    )?;
+    Ok(())
 }
 
 /// A recorder thread subscribed to every stream of a namespace.
@@ -163,14 +228,29 @@ impl Recorder {
             };
             let _tp = tp;
             let mut idle_rounds = 0;
+            // Foxglove's view of frames and actions, beside the wire channels (created at the
+            // first frame, which tells the number of views).
+            let mut fox: Option<foxglove::Channels> = None;
+            let none = |_: &mut Writer, _, _: &TensorHeader, _: &[u8]| Ok(());
             loop {
-                let f = put(&mut w, ids[0], &mut subs.0)?;
+                let f = put(&mut w, ids[0], &mut subs.0, |w, t, h, p| {
+                    foxglove_frame(&mut fox, w, t, h, p)
+                })?;
                 progress2.frames.fetch_add(f, Ordering::Relaxed);
                 let mut n = f;
-                n += put(&mut w, ids[1], &mut subs.1)?;
-                n += put(&mut w, ids[2], &mut subs.2)?;
-                n += put(&mut w, ids[3], &mut subs.3)?;
-                let a = put(&mut w, ids[4], &mut subs.4)?;
+                n += put(&mut w, ids[1], &mut subs.1, none)?;
+                n += put(&mut w, ids[2], &mut subs.2, none)?;
+                n += put(&mut w, ids[3], &mut subs.3, none)?;
+                let a = put(&mut w, ids[4], &mut subs.4, |w, t, h, p| match &fox {
+                    Some(fx) => {
+                        let steps: Vec<f32> = p
+                            .chunks_exact(4)
+                            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                            .collect();
+                        Ok(fx.write_actions(w, t, h.obs_frame_id, h.action_dim as usize, &steps)?)
+                    }
+                    None => Ok(()),
+                })?;
                 progress2.actions.fetch_add(a, Ordering::Relaxed);
                 n += a;
                 if n == 0 {

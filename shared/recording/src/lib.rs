@@ -7,6 +7,8 @@
 //! The reader walks the records itself so that a truncated or corrupt file is reported with the byte
 //! offset of the bad record.
 
+pub mod foxglove;
+
 use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
 use std::io::{BufWriter, Read, Write};
@@ -44,6 +46,8 @@ pub enum Error {
     },
     #[error("{path}: unknown channel id {channel}")]
     UnknownChannel { path: PathBuf, channel: u16 },
+    #[error("cannot encode {what}")]
+    Encode { what: String },
 }
 
 type Result<T> = std::result::Result<T, Error>;

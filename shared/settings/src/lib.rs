@@ -109,6 +109,11 @@ pub enum Source {
     Replay,
     /// A deterministic moving pattern with a fixed two-camera rig (tests).
     Synthetic,
+    /// Another process publishes the frames (the Python client in `shared/python/`, a robot's
+    /// driver) and takes the action chunks; the camera node only watches the stream: it is ready at
+    /// once, reports a silence of `external_timeout` seconds, and counts frames, chunks and stale
+    /// steps as the camera does.
+    External,
 }
 
 impl Source {
@@ -118,6 +123,7 @@ impl Source {
             Self::Sim => "sim",
             Self::Replay => "replay",
             Self::Synthetic => "synthetic",
+            Self::External => "external",
         }
     }
 }
@@ -138,6 +144,9 @@ pub struct Camera {
     pub replay: Option<PathBuf>,
     /// Replay speed: 1 = the recorded rate, 2 = twice as fast, 0 = as fast as the pipeline takes.
     pub speed: f64,
+    /// `source = "external"`: seconds without a frame after which the camera node reports that the
+    /// external source is silent (a warning and a count, not a failure: a robot may pause).
+    pub external_timeout: f64,
 }
 
 impl Default for Camera {
@@ -148,6 +157,7 @@ impl Default for Camera {
             sim_seed: 0,
             replay: None,
             speed: 1.0,
+            external_timeout: 5.0,
         }
     }
 }
@@ -593,6 +603,14 @@ impl Pipeline {
                 }
             }
             Source::Synthetic => {}
+            Source::External => {
+                if !(0.1..=3600.0).contains(&c.external_timeout) {
+                    return Err(bad(
+                        "pipeline.camera.external_timeout",
+                        format!("{}: expected 0.1 to 3600 seconds", c.external_timeout),
+                    ));
+                }
+            }
         }
         Ok(())
     }
@@ -609,7 +627,7 @@ impl Pipeline {
     /// Delivery of `stream` in this mode: the deterministic modes are lossless end to end.
     pub fn delivery(&self, stream: Stream) -> Delivery {
         if self.mode.is_deterministic() {
-            Delivery::Lossless { depth: 4 }
+            r3dp_schemas::DETERMINISTIC_DELIVERY
         } else {
             stream.realtime_delivery()
         }

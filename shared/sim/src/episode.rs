@@ -5,8 +5,11 @@
 //!   payload), so replay is bit-exact; log time = simulated time;
 //! * `/actions` — the `f32` action applied after each frame (one fewer than frames: the last frame
 //!   shows the outcome);
-//! * `/<view>/calibration` — `foxglove.CameraCalibration` (JSON), once per view, so Foxglove can show
-//!   the rig;
+//! * Foxglove's view of the same data ([`r3dp_recording::foxglove`]), so a recorded episode opens in
+//!   Foxglove without conversion: `/camera/<view>/image` (`foxglove.CompressedImage`, PNG),
+//!   `/camera/<view>/calibration` (`foxglove.CameraCalibration`, K), `/camera/<view>/depth`
+//!   (`foxglove.RawImage`, `16UC1` in the `/depth` unit), `/foxglove/proprio` and
+//!   `/foxglove/actions` (`r3dp.Vector` JSON: plottable values);
 //! * `/depth` — per frame, camera-frame depth of every view, `u16` little-endian `[V, H, W]` in units of
 //!   0.1 mm (0 = nothing hit); geometry supervision for the teacher VGGT (#15);
 //! * `/ids` — per frame, the object-id mask `u8` `[V, H, W]` (see [`crate::render::ids`]);
@@ -14,7 +17,7 @@
 //!   whether the light was varied.
 
 use crate::{ACTION_DIM, Env, EnvConfig, Error, Expert, PROPRIO_DIM, Task};
-use r3dp_recording::{Recording, Schema, WIRE_ENCODING, Writer};
+use r3dp_recording::{Recording, Schema, WIRE_ENCODING, Writer, foxglove};
 use r3dp_schemas::{FrameHeader, WireHeader};
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -37,7 +40,6 @@ const IDS_LAYOUT: &str = "u8 [num_views, H, W]: object ids (0 background, 1 tabl
 i, 30+arm gripper)";
 const ACTION_LAYOUT: &str = "f32 little-endian [10]: left x, y, z, yaw, grip; right x, y, z, yaw, grip \
 (grip >= 0.5 opens)";
-const CAMERA_CALIBRATION_SCHEMA: &str = r#"{"title":"foxglove.CameraCalibration","type":"object","properties":{"timestamp":{"type":"object","properties":{"sec":{"type":"integer"},"nsec":{"type":"integer"}}},"frame_id":{"type":"string"},"width":{"type":"integer"},"height":{"type":"integer"},"distortion_model":{"type":"string"},"D":{"type":"array","items":{"type":"number"}},"K":{"type":"array","items":{"type":"number"}},"R":{"type":"array","items":{"type":"number"}},"P":{"type":"array","items":{"type":"number"}}}}"#;
 
 /// What an episode was.
 #[derive(Debug, Clone, PartialEq)]
@@ -102,31 +104,8 @@ pub fn record(
         "r3dp-f32le",
         &BTreeMap::new(),
     )?;
-    for cam in &env.cameras {
-        let ch = w.channel(
-            &format!("/{}/calibration", cam.name),
-            Schema {
-                name: "foxglove.CameraCalibration",
-                encoding: "jsonschema",
-                data: CAMERA_CALIBRATION_SCHEMA.as_bytes(),
-            },
-            "json",
-            &BTreeMap::new(),
-        )?;
-        let k = cam.k_row_major();
-        let msg = serde_json::json!({
-            "timestamp": {"sec": 0, "nsec": 0},
-            "frame_id": cam.name,
-            "width": cam.width,
-            "height": cam.height,
-            "distortion_model": "plumb_bob",
-            "D": [0.0, 0.0, 0.0, 0.0, 0.0],
-            "K": k,
-            "R": [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
-            "P": [k[0], k[1], k[2], 0.0, k[3], k[4], k[5], 0.0, k[6], k[7], k[8], 0.0],
-        });
-        w.write(ch, 0, msg.to_string().as_bytes())?;
-    }
+    let names: Vec<String> = env.cameras.iter().map(|c| c.name.clone()).collect();
+    let fox = foxglove::Channels::add(&mut w, &names, true)?;
     let dt_ns = (f64::from(config.control_dt) * 1e9).round() as u64;
     let depth = w.channel(
         DEPTH,
@@ -151,6 +130,22 @@ pub fn record(
         msg.resize(n + h.payload_bytes()?, 0);
         env.write_payload(&h, &views, &mut msg[n..]);
         w.write(frames, t, &msg)?;
+        let px = h.pixel_bytes();
+        let proprio: Vec<f32> = msg[n + h.proprio_offset()..]
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect();
+        let nv = h.num_views as usize;
+        fox.write_frame(
+            &mut w,
+            t,
+            id,
+            h.width,
+            h.height,
+            &msg[n..n + px],
+            &h.intrinsics[..nv],
+            &proprio,
+        )?;
         let d: Vec<u8> = views
             .iter()
             .flat_map(|v| {
@@ -160,6 +155,7 @@ pub fn record(
             })
             .collect();
         w.write(depth, t, &d)?;
+        fox.write_depth(&mut w, t, h.width, h.height, &d)?;
         let m: Vec<u8> = views.iter().flat_map(|v| v.ids.iter().copied()).collect();
         w.write(ids, t, &m)?;
         if success || env.timed_out() {
@@ -167,6 +163,7 @@ pub fn record(
         }
         let a = expert.act(&env.world);
         w.write(actions, t, bytemuck::cast_slice(&a))?;
+        fox.write_actions(&mut w, t, id, ACTION_DIM, &a)?;
         env.step(&a)?;
         success = env.success();
         id += 1;

@@ -44,20 +44,63 @@ fn an_episode_reads_back_bit_exact() {
             env.step(&a).unwrap();
         }
     }
-    // Calibration channels agree with the frame headers.
+    // The Foxglove channels agree with the wire frames: calibration with K, each view's PNG with
+    // its planar pixels, proprio and actions with the payload's values, depth with `/depth`.
     let rec = r3dp_recording::Recording::read(&path).unwrap();
+    let (h0, p0) = (&ep.frames[0].1, &ep.frames[0].2);
+    let (w, hh) = (h0.width as usize, h0.height as usize);
+    let plane = w * hh;
     for (v, name) in meta.views.iter().enumerate() {
-        let m = rec.on(&format!("/{name}/calibration")).next().unwrap();
+        let topic = |t: &str| format!("/camera/{name}/{t}");
+        let schema = |t: &str| rec.channel(&topic(t)).unwrap().schema_name.clone();
+        assert_eq!(schema("calibration"), "foxglove.CameraCalibration");
+        assert_eq!(schema("image"), "foxglove.CompressedImage");
+        assert_eq!(schema("depth"), "foxglove.RawImage");
+        let m = rec.on(&topic("calibration")).next().unwrap();
         let j: serde_json::Value = serde_json::from_slice(&m.data).unwrap();
         let k: Vec<f64> = serde_json::from_value(j["K"].clone()).unwrap();
-        assert_eq!(k, ep.frames[0].1.intrinsics[v].to_vec());
+        assert_eq!(k, h0.intrinsics[v].to_vec());
+        assert_eq!(j["frame_id"], name.as_str());
+        // The first image decodes to the first frame's pixels of this view, exactly.
+        let images: Vec<_> = rec.on(&topic("image")).collect();
+        assert_eq!(images.len(), ep.frames.len());
+        let j: serde_json::Value = serde_json::from_slice(&images[0].data).unwrap();
+        assert_eq!(j["format"], "png");
+        use base64::Engine;
+        let png = base64::engine::general_purpose::STANDARD
+            .decode(j["data"].as_str().unwrap())
+            .unwrap();
+        let mut reader = png::Decoder::new(std::io::Cursor::new(png))
+            .read_info()
+            .unwrap();
+        let mut rgb = vec![0u8; reader.output_buffer_size()];
+        let info = reader.next_frame(&mut rgb).unwrap();
+        assert_eq!((info.width as usize, info.height as usize), (w, hh));
+        for i in [0, plane / 2, plane - 1] {
+            for c in 0..3 {
+                assert_eq!(
+                    rgb[3 * i + c],
+                    p0[v * 3 * plane + c * plane + i],
+                    "view {v} px {i}"
+                );
+            }
+        }
+        let d: serde_json::Value =
+            serde_json::from_slice(&rec.on(&topic("depth")).next().unwrap().data).unwrap();
         assert_eq!(
-            rec.channel(&format!("/{name}/calibration"))
-                .unwrap()
-                .schema_name,
-            "foxglove.CameraCalibration"
+            (d["encoding"].as_str(), d["step"].as_u64()),
+            (Some("16UC1"), Some(2 * w as u64))
         );
     }
+    let pro: serde_json::Value =
+        serde_json::from_slice(&rec.on("/foxglove/proprio").next().unwrap().data).unwrap();
+    let values: Vec<f32> = serde_json::from_value(pro["values"].clone()).unwrap();
+    assert_eq!(values.len(), h0.proprio_len as usize);
+    assert_eq!(pro["names"][0], "arm0.x");
+    let act: serde_json::Value =
+        serde_json::from_slice(&rec.on("/foxglove/actions").next().unwrap().data).unwrap();
+    let a0: Vec<f32> = serde_json::from_value(act["values"].clone()).unwrap();
+    assert_eq!(a0, ep.actions[0].to_vec());
 }
 
 #[test]

@@ -14,11 +14,25 @@ use std::path::PathBuf;
 
 /// Longest `root path + prefix` iceoryx2 can live with: it names event sockets
 /// `<root><prefix><u128 listener id>.event`, and a Unix socket path holds at most 107 bytes.
-const MAX_ROOT_AND_PREFIX: usize = 107 - 39 - ".event".len();
+pub(crate) const MAX_ROOT_AND_PREFIX: usize = 107 - 39 - ".event".len();
 /// Event id a new notifier (publisher) emits; samples use the default id 0.
-const NOTIFIER_CREATED_EVENT: usize = 1;
+pub(crate) const NOTIFIER_CREATED_EVENT: usize = 1;
+/// Notifiers of a stream's event service: its publisher, and a restarted one whose predecessor's
+/// node is not cleaned yet.
+pub(crate) const MAX_NOTIFIERS: usize = 2;
 /// Samples a subscriber may hold at once (the one being processed plus one just received).
-const MAX_BORROWED: usize = 2;
+pub(crate) const MAX_BORROWED: usize = 2;
+/// Publishers per stream: one producer each.
+pub(crate) const MAX_PUBLISHERS: usize = 1;
+
+/// The iceoryx2 QoS of a delivery: (subscriber buffer, history, safe overflow).
+pub(crate) fn qos(delivery: Delivery) -> (usize, usize, bool) {
+    match delivery {
+        Delivery::Latest => (1, 1, true),
+        Delivery::Queue { depth } => (depth.max(1), 1, true),
+        Delivery::Lossless { depth } => (depth.max(1), 0, false),
+    }
+}
 
 /// Options of one port. The service is created by whichever side comes first, with these QoS; the other
 /// side must ask for the same [`Delivery`].
@@ -29,8 +43,9 @@ pub struct PortOptions {
     pub max_payload_bytes: usize,
     /// Delivery semantics; `None` means [`Stream::realtime_delivery`].
     pub delivery: Option<Delivery>,
-    /// Subscribers the service admits. Default 4 (slow encoder, fast encoder, fuser, recorder).
-    pub max_subscribers: usize,
+    /// Subscribers the service admits; `None` means [`Stream::max_subscribers`]. Every port of a
+    /// stream must ask for the same number (the creator's is the service's).
+    pub max_subscribers: Option<usize>,
 }
 
 impl PortOptions {
@@ -39,7 +54,7 @@ impl PortOptions {
         Self {
             max_payload_bytes,
             delivery: None,
-            max_subscribers: 4,
+            max_subscribers: None,
         }
     }
 
@@ -51,7 +66,7 @@ impl PortOptions {
 
     /// Sets how many subscribers the service admits.
     pub fn max_subscribers(mut self, n: usize) -> Self {
-        self.max_subscribers = n.max(1);
+        self.max_subscribers = Some(n.max(1));
         self
     }
 }
@@ -269,7 +284,8 @@ impl Transport {
     ) -> Result<Publisher<H>> {
         let name = self.namespace.service_name(stream);
         let delivery = opts.delivery.unwrap_or(stream.realtime_delivery());
-        let (pubsub, event) = self.open_services::<H>(&name, delivery, opts.max_subscribers)?;
+        let subscribers = opts.max_subscribers.unwrap_or(stream.max_subscribers());
+        let (pubsub, event) = self.open_services::<H>(&name, delivery, subscribers)?;
         let prefix = Self::shm_prefix(&self.namespace);
         let before = crate::shm::data_segments(&prefix);
         let publisher = Publisher::create(
@@ -297,7 +313,8 @@ impl Transport {
     ) -> Result<Subscriber<H>> {
         let name = self.namespace.service_name(stream);
         let delivery = opts.delivery.unwrap_or(stream.realtime_delivery());
-        let (pubsub, event) = self.open_services::<H>(&name, delivery, opts.max_subscribers)?;
+        let subscribers = opts.max_subscribers.unwrap_or(stream.max_subscribers());
+        let (pubsub, event) = self.open_services::<H>(&name, delivery, subscribers)?;
         Subscriber::create(name, pubsub, event, delivery, mode)
     }
 
@@ -314,11 +331,7 @@ impl Transport {
         };
         let service_name =
             ServiceName::new(name).map_err(|e| open_err("parse the service name", Box::new(e)))?;
-        let (buffer, history, safe_overflow) = match delivery {
-            Delivery::Latest => (1, 1, true),
-            Delivery::Queue { depth } => (depth.max(1), 1, true),
-            Delivery::Lossless { depth } => (depth.max(1), 0, false),
-        };
+        let (buffer, history, safe_overflow) = qos(delivery);
         let pubsub = self
             .node
             .service_builder(&service_name)
@@ -329,7 +342,7 @@ impl Transport {
             .history_size(history)
             .subscriber_max_borrowed_samples(MAX_BORROWED)
             .max_subscribers(max_subscribers)
-            .max_publishers(1)
+            .max_publishers(MAX_PUBLISHERS)
             .open_or_create();
         let pubsub = match pubsub {
             Ok(p) => p,
@@ -350,7 +363,7 @@ impl Transport {
             // A new publisher's notifier wakes waiting subscribers, which then connect to it at once
             // (iceoryx2 connects a subscriber to a publisher inside its next `receive`).
             .notifier_created_event(EventId::new(NOTIFIER_CREATED_EVENT))
-            .max_notifiers(2)
+            .max_notifiers(MAX_NOTIFIERS)
             .max_listeners(max_subscribers + 1)
             .open_or_create()
             .map_err(|e| open_err("open or create the event service", Box::new(e)))?;

@@ -35,6 +35,7 @@
 pub mod access;
 mod block;
 mod context;
+mod description;
 mod error;
 pub mod pattern;
 mod publisher;
@@ -44,6 +45,7 @@ mod subscriber;
 mod wait;
 
 pub use context::{PortOptions, Transport};
+pub use description::{WIRE_JSON, wire_description};
 pub use error::Error;
 pub use publisher::{Loan, Publisher, SendReport};
 pub use r3dp_schemas::{Delivery, Namespace, Stream};

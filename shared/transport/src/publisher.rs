@@ -25,6 +25,9 @@ pub struct Publisher<H: WireHeader> {
     _event: event::PortFactory<ipc::Service>,
 }
 
+/// Chunks a publisher may hold loaned at once.
+pub(crate) const MAX_LOANED: usize = 2;
+
 /// How long [`Publisher::wait_for_subscribers`] gives subscribers to connect: three poll slices.
 const CONNECT_GRACE: std::time::Duration = std::time::Duration::from_millis(150);
 
@@ -74,7 +77,7 @@ impl<H: WireHeader> Publisher<H> {
                 .publisher_builder()
                 .initial_max_slice_len(blocks_for(max_payload_bytes).max(1))
                 .allocation_strategy(AllocationStrategy::Static)
-                .max_loaned_samples(2);
+                .max_loaned_samples(MAX_LOANED);
             match delivery {
                 Delivery::Lossless { .. } => b
                     .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)

@@ -96,10 +96,7 @@ impl<H: WireHeader> Subscriber<H> {
         delivery: Delivery,
         mode: ReadMode,
     ) -> Result<Self> {
-        let buffer = match delivery {
-            Delivery::Latest => 1,
-            Delivery::Queue { depth } | Delivery::Lossless { depth } => depth.max(1),
-        };
+        let (buffer, _, _) = crate::context::qos(delivery);
         let port = pubsub
             .subscriber_builder()
             .buffer_size(buffer)

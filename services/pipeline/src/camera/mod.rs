@@ -4,8 +4,10 @@
 //! it publishes a frame every control period; with chunk execution (the simulator only) one frame per
 //! chunk, whose first `n_action_steps` steps are then executed one per period. Sources, one module each:
 //! [`sim`] (the built-in simulator in closed loop; on simulated time in the deterministic modes),
-//! [`replay`] (MCAP recordings) and [`synthetic`] (a moving pattern for tests).
+//! [`replay`] (MCAP recordings) and [`synthetic`] (a moving pattern for tests). With an
+//! [`external`] source another process publishes the frames and the camera node only watches.
 
+pub mod external;
 pub mod replay;
 pub mod sim;
 pub mod synthetic;
@@ -115,6 +117,9 @@ impl FrameSource {
             Source::Synthetic => Self::Synthetic,
             Source::Sim => Self::Sim(Box::new(SimSource::open(p)?)),
             Source::Replay => Self::Replay(replay::ReplaySource::open(p)?),
+            Source::External => {
+                anyhow::bail!("the external source's frames come from another process")
+            }
         })
     }
 
@@ -195,6 +200,9 @@ fn default_readers(mode: Mode) -> usize {
 /// Runs the camera until `frames` are sent (then lingers to execute the last chunks) or SIGTERM.
 pub fn run(a: CameraArgs) -> Result<()> {
     let s = a.service.load(Stage::Camera)?;
+    if s.settings.camera.source == Source::External {
+        return external::run(&a, s);
+    }
     let p = &s.settings;
     // This run's outcomes only (the supervisor reports the file if it exists).
     let episodes_file = s.out.join(r3dp_telemetry::episodes::FILE);

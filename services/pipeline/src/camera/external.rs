@@ -1,0 +1,146 @@
+//! The external source (`source = "external"`): another process publishes the frames — the Python
+//! client (`shared/python/`), a robot's driver — and executes the action chunks. The camera node
+//! then only watches, so that the supervisor and `r3dp check` treat the pipeline as with any other
+//! source: it is ready at once (heartbeating, so a pipeline waiting for its robot is not a hang),
+//! warns when no frame has come for `camera.external_timeout` seconds (a count, not a failure: a
+//! robot may pause), and counts frames, sequence gaps, chunks and stale steps with the same rule as
+//! the camera ([`crate::wire::stale_steps`]) — what the external executor will have seen.
+
+use super::CameraArgs;
+use crate::monitor::Monitor;
+use crate::service::Service;
+use crate::wire;
+use anyhow::Result;
+use r3dp_schemas::{ActionChunkHeader, FrameHeader, Stream, clock};
+use r3dp_settings::Execution;
+use r3dp_transport::{PortOptions, ReadMode, Transport, shutdown, wait_any};
+use std::time::{Duration, Instant};
+
+/// What the watcher saw.
+#[derive(Debug, Default, Clone, PartialEq)]
+pub struct Watch {
+    /// Frames received.
+    pub frames: u64,
+    /// First and last frame id received.
+    pub ids: Option<(u64, u64)>,
+    /// Frames whose id did not follow the previous one (a new publisher, or frames the client
+    /// skipped); the fast encoder treats a new generation as a camera restart.
+    pub id_jumps: u64,
+    /// Action chunks received.
+    pub chunks: u64,
+    /// Steps executed in time.
+    pub executed: u64,
+    /// Steps already due when their chunk arrived (skipped).
+    pub stale: u64,
+    /// Silences of `external_timeout` or longer.
+    pub silences: u64,
+    /// The longest gap between two frames, seconds.
+    pub longest_gap_s: f64,
+}
+
+impl Watch {
+    /// The camera's end line.
+    pub fn line(&self, dropped: u64) -> String {
+        let ids = self
+            .ids
+            .map_or("none".to_owned(), |(a, b)| format!("{a}..={b}"));
+        format!(
+            "external source: received {} frames (ids {ids}, {} id jumps, {dropped} dropped); {} \
+             chunks, {} steps executed, {} stale steps skipped; {} silences, longest gap {:.2} s",
+            self.frames,
+            self.id_jumps,
+            self.chunks,
+            self.executed,
+            self.stale,
+            self.silences,
+            self.longest_gap_s
+        )
+    }
+}
+
+/// Watches until SIGTERM, or until `--frames` frames have come.
+pub fn run(a: &CameraArgs, s: Service) -> Result<()> {
+    let p = &s.settings;
+    anyhow::ensure!(
+        a.episodes == 0,
+        "--episodes counts simulator episodes; the external camera has none"
+    );
+    let tp = Transport::new(&p.ns()?, "camera")?;
+    let mut frames = tp.subscriber::<FrameHeader>(
+        Stream::Frames,
+        ReadMode::Queue,
+        PortOptions::default().delivery(p.delivery(Stream::Frames)),
+    )?;
+    let mut actions = tp.subscriber::<ActionChunkHeader>(
+        Stream::Actions,
+        ReadMode::Queue,
+        PortOptions::default().delivery(p.delivery(Stream::Actions)),
+    )?;
+    frames.set_wait_strategy(s.wait);
+    actions.set_wait_strategy(s.wait);
+    println!("ready");
+    let mut lat = Monitor::new(&s);
+    let chunk_steps = (p.execution == Execution::Chunk).then_some(p.n_action_steps);
+    let timeout = Duration::from_secs_f64(p.camera.external_timeout);
+    let mut w = Watch::default();
+    let mut last_frame = Instant::now();
+    let mut silent = false;
+    while !shutdown::requested() && (a.frames == 0 || w.frames < a.frames) {
+        lat.tick();
+        wait_any(&[&frames, &actions], Duration::from_millis(100))?;
+        while let Some(f) = frames.try_next()? {
+            let h = f.header();
+            if !lat.accept(p, h) {
+                continue;
+            }
+            let gap = last_frame.elapsed().as_secs_f64();
+            if w.frames > 0 {
+                w.longest_gap_s = w.longest_gap_s.max(gap);
+                lat.record_ns("frame_interval", (gap * 1e9) as u64);
+            }
+            if silent {
+                tracing::info!(frame = h.frame_id, after_s = gap, "frames again");
+                silent = false;
+            }
+            last_frame = Instant::now();
+            if let Some((_, prev)) = w.ids
+                && h.frame_id != prev + 1
+            {
+                w.id_jumps += 1;
+            }
+            w.ids = Some((w.ids.map_or(h.frame_id, |(a, _)| a), h.frame_id));
+            w.frames += 1;
+            lat.produced += 1;
+        }
+        while let Some(c) = actions.try_next()? {
+            let h = c.header();
+            let now = clock::monotonic_ns();
+            lat.record_ns("action_latency", now.saturating_sub(h.t_obs_ns));
+            let span = chunk_steps.map_or(h.horizon, |n| n.min(h.horizon));
+            let late = wire::stale_steps(h, now, chunk_steps).min(u64::from(span));
+            w.stale += late;
+            w.executed += u64::from(span) - late;
+            w.chunks += 1;
+        }
+        if !silent && last_frame.elapsed() >= timeout {
+            silent = true;
+            w.silences += 1;
+            tracing::warn!(
+                seconds = last_frame.elapsed().as_secs_f64(),
+                frames = w.frames,
+                "external source: no frames for {:.1} s (is the client running and publishing \
+                 to namespace {}?)",
+                timeout.as_secs_f64(),
+                p.namespace
+            );
+            println!(
+                "external source: no frames for {:.1} s",
+                last_frame.elapsed().as_secs_f64()
+            );
+        }
+    }
+    lat.dropped = frames.stats().dropped;
+    lat.finish()?;
+    println!("{}", w.line(frames.stats().dropped));
+    Ok(())
+}
