@@ -79,6 +79,54 @@ fn events_of(events: &Events) -> Vec<Event> {
     events.lock().unwrap_or_else(|p| p.into_inner()).clone()
 }
 
+/// The probe thread and what the harness shares with it.
+struct Prober {
+    events: Events,
+    stop: Arc<AtomicBool>,
+    opened: Arc<AtomicBool>,
+    thread: std::thread::JoinHandle<Result<Vec<(Stream, u64)>>>,
+}
+
+impl Prober {
+    /// Starts [`probe`] on its own thread (iceoryx2 ports are not `Send`).
+    fn start(ns: &Namespace, delivery: Vec<(Stream, Delivery)>) -> Self {
+        let events: Events = Arc::default();
+        let (stop, opened) = (
+            Arc::new(AtomicBool::new(false)),
+            Arc::new(AtomicBool::new(false)),
+        );
+        let thread = {
+            let (ns, events, stop, opened) =
+                (ns.clone(), events.clone(), stop.clone(), opened.clone());
+            std::thread::spawn(move || probe(&ns, &delivery, &events, &stop, &opened))
+        };
+        Self {
+            events,
+            stop,
+            opened,
+            thread,
+        }
+    }
+
+    fn is_finished(&self) -> bool {
+        self.thread.is_finished()
+    }
+
+    /// Whether the probe has subscribed to every stream.
+    fn opened(&self) -> bool {
+        self.opened.load(Ordering::SeqCst)
+    }
+
+    /// Stops the probe; its own losses per stream.
+    fn finish(self) -> Result<Vec<(Stream, u64)>> {
+        self.stop.store(true, Ordering::SeqCst);
+        match self.thread.join() {
+            Ok(r) => r.context("the probe"),
+            Err(_) => bail!("the probe panicked"),
+        }
+    }
+}
+
 /// The stream a stage publishes.
 fn output(stage: Stage) -> Stream {
     match stage {
@@ -534,17 +582,10 @@ pub fn run(a: Args) -> Result<()> {
         "ready services",
         || ready.load(Ordering::SeqCst),
     )?;
-    let events: Events = Arc::default();
-    let (stop, opened) = (
-        Arc::new(AtomicBool::new(false)),
-        Arc::new(AtomicBool::new(false)),
-    );
-    let prober = {
-        let (ns, events, stop, opened) = (ns.clone(), events.clone(), stop.clone(), opened.clone());
-        std::thread::spawn(move || probe(&ns, &delivery, &events, &stop, &opened))
-    };
+    let prober = Prober::start(&ns, delivery);
+    let events = prober.events.clone();
     wait_for(&mut up, Duration::from_secs(30), "probe", || {
-        opened.load(Ordering::SeqCst) || prober.is_finished()
+        prober.opened() || prober.is_finished()
     })?;
     wait_for(
         &mut up,
@@ -606,11 +647,7 @@ pub fn run(a: Args) -> Result<()> {
         .iter()
         .map(|t| (t.id.clone(), Heartbeat::read_dir(&t.health)))
         .collect();
-    stop.store(true, Ordering::SeqCst);
-    let lost = match prober.join() {
-        Ok(r) => r.context("the probe")?,
-        Err(_) => bail!("the probe panicked"),
-    };
+    let lost = prober.finish()?;
     let events = events_of(&events);
 
     // The supervisor killed: its children must die with it; the next `r3dp up` starts clean.
@@ -827,26 +864,13 @@ fn failing_slow_encoder(a: &Args, run_dir: &Path) -> Result<String> {
         .iter()
         .map(|&s| (s, c.pipeline.delivery(s)))
         .collect();
-    let events: Events = Arc::default();
-    let (stop, opened) = (
-        Arc::new(AtomicBool::new(false)),
-        Arc::new(AtomicBool::new(false)),
-    );
-    let prober = {
-        let (ns, events, stop, opened) = (ns.clone(), events.clone(), stop.clone(), opened.clone());
-        std::thread::spawn(move || probe(&ns, &delivery, &events, &stop, &opened))
-    };
+    let prober = Prober::start(&ns, delivery);
+    let events = prober.events.clone();
     let t0 = clock::monotonic_ns();
     let started = Instant::now();
     let report = r3dp_supervisor::Supervisor::new(c.clone())
         .run_until(|_| started.elapsed().as_secs_f64() >= seconds || prober.is_finished())?;
-    stop.store(true, Ordering::SeqCst);
-    match prober.join() {
-        Ok(r) => {
-            r.context("the probe")?;
-        }
-        Err(_) => bail!("the probe panicked"),
-    }
+    prober.finish()?;
     let node = report.nodes.iter().find(|n| n.id == id);
     let chunks: Vec<u64> = events_of(&events)
         .iter()

@@ -211,22 +211,12 @@ fn a_realtime_service_runs_sched_fifo_or_says_why_not() {
     assert!(out.status.success(), "{stdout}\n{stderr}");
     // Where this machine lets a process run SCHED_FIFO and lock its memory (root with
     // CAP_SYS_NICE and CAP_IPC_LOCK, real-time budget above 0), the service must get both.
-    let caps = std::fs::read_to_string("/proc/self/status")
-        .ok()
-        .and_then(|s| {
-            let hex = s
-                .lines()
-                .find_map(|l| l.strip_prefix("CapEff:"))?
-                .trim()
-                .to_owned();
-            u64::from_str_radix(&hex, 16).ok()
-        })
-        .unwrap_or(0);
+    let ipc_lock = r3dp_pipeline::has_capability(14);
     let fifo_ok = std::process::Command::new("chrt")
         .args(["-f", "10", "true"])
         .status()
         .is_ok_and(|s| s.success());
-    if fifo_ok && caps & (1 << 14) != 0 {
+    if fifo_ok && ipc_lock {
         assert!(
             stderr.contains("realtime: SCHED_FIFO, memory locked"),
             "this machine allows SCHED_FIFO and mlockall: {stderr}"

@@ -26,4 +26,4 @@ pub mod slow_encoder;
 pub mod wire;
 
 pub use r3dp_settings::{Mode, Pipeline};
-pub use service::{Service, ServiceArgs};
+pub use service::{Service, ServiceArgs, has_capability};

@@ -142,8 +142,9 @@ fn apply_realtime() -> Result<()> {
     Ok(())
 }
 
-/// Whether this process has capability `bit` in its effective set (`/proc/self/status`).
-fn has_capability(bit: u32) -> bool {
+/// Whether this process has capability `bit` in its effective set (`/proc/self/status`), e.g.
+/// 14 = `CAP_IPC_LOCK`. Also what the realtime test asks of the machine it runs on.
+pub fn has_capability(bit: u32) -> bool {
     std::fs::read_to_string("/proc/self/status")
         .ok()
         .and_then(|s| {

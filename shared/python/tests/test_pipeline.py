@@ -39,7 +39,7 @@ ready_timeout = 300.0
 
 [pipeline.camera]
 source = "external"
-external_timeout = 30.0
+external_timeout = 2.0
 
 [pipeline.models]
 preset = "cpu"
@@ -103,6 +103,9 @@ class ExternalSourceTest(unittest.TestCase):
                 camera_log = f.read()
             self.assertIn(f"external source: received {FRAMES} frames", camera_log)
             self.assertIn(f"{FRAMES} chunks", camera_log)
+            self.assertIn("external source: no frames for", camera_log)
+            m = re.search(r"(\d+) silences", camera_log)
+            self.assertTrue(m and int(m.group(1)) >= 1, camera_log[-2000:])
 
     def run_client(self, out, up):
         resolved = os.path.join(out, "resolved.toml")
@@ -157,8 +160,11 @@ class ExternalSourceTest(unittest.TestCase):
         self.assertEqual(actions.received, FRAMES)
         self.assertEqual(actions.dropped, 0)
         frames.close()
-        # No frames now: the pipeline is idle, not hung; a closed publisher cannot send.
+        # No frames now: the pipeline is idle, not hung (no chunk, no restart), and the camera node
+        # reports the silence once external_timeout (2 s) has passed.
         self.assertIsNone(actions.next(timeout=0.5))
+        time.sleep(3.0)
+        self.assertIsNone(up.poll(), "the pipeline stopped while its source was silent")
 
 
 class NoPipelineTest(unittest.TestCase):
