@@ -23,13 +23,12 @@ ap.add_argument("--width", type=int, default=224)
 ap.add_argument("--proprio", type=int, default=10)
 ap.add_argument("--rate", type=float, default=10.0)
 ap.add_argument("--seconds", type=float, default=15.0)
-ap.add_argument("--readers", type=int, default=4)
 ap.add_argument("--out", required=True)
 a = ap.parse_args()
 
 frames = FramePublisher(a.namespace, views=a.views, height=a.height, width=a.width,
                         proprio_dim=a.proprio, mode=a.mode)
-frames.wait_for_subscribers(a.readers, timeout=300)
+frames.wait_for_pipeline(timeout=300)
 V, H, W = a.views, a.height, a.width
 K = np.tile(np.array([[0.9 * W, 0, W / 2], [0, 0.9 * W, H / 2], [0, 0, 1.0]]), (V, 1, 1))
 T = np.tile(np.eye(4), (V, 1, 1))

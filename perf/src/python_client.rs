@@ -96,6 +96,7 @@ pub fn run(a: Args) -> Result<()> {
     let mut send_ns: Vec<u64> = Vec::new();
     let mut prepare_ns: Vec<u64> = Vec::new();
     let mut frames = [0u64; 2];
+    let mut geometry = String::new();
     for round in 0..a.rounds {
         let order = if round % 2 == 0 {
             [Src::Rust, Src::Python]
@@ -131,6 +132,11 @@ pub fn run(a: Args) -> Result<()> {
                 src.name(),
                 a.seconds
             );
+            let p = &c.pipeline;
+            geometry = format!(
+                "{} × 3 × {} × {} frames at {} Hz",
+                p.views, p.height, p.width, p.rate_hz
+            );
             let times = out.join("send-times.json");
             let mut child: Option<Child> = None;
             if src == Src::Python {
@@ -156,7 +162,14 @@ pub fn run(a: Args) -> Result<()> {
             }
             let report = Supervisor::new(c.clone()).run();
             if let Some(mut ch) = child {
+                if report.is_err() {
+                    // The publisher would wait minutes for readers that never come.
+                    let _ = ch.kill();
+                }
                 let status = ch.wait()?;
+                if let Err(e) = &report {
+                    anyhow::bail!("{}: {e}", src.name());
+                }
                 ensure!(status.success(), "the Python publisher failed: {status}");
                 let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&times)?)?;
                 let k = src as usize;
@@ -192,7 +205,7 @@ pub fn run(a: Args) -> Result<()> {
     }
     send_ns.sort_unstable();
     prepare_ns.sort_unstable();
-    let md = render(&a, &merged, &send_ns, &prepare_ns, frames);
+    let md = render(&a, &geometry, &merged, &send_ns, &prepare_ns, frames);
     println!("{md}");
     std::fs::create_dir_all(&a.out)?;
     write_atomic(&a.out.join("python-client.md"), md.as_bytes())?;
@@ -209,6 +222,7 @@ pub fn run(a: Args) -> Result<()> {
 
 fn render(
     a: &Args,
+    geometry: &str,
     merged: &[Histograms; 2],
     send_ns: &[u64],
     prepare_ns: &[u64],
@@ -220,9 +234,8 @@ fn render(
         md,
         "# Python client vs Rust camera: one-way frame latency into the fast encoder\n\n\
          `cargo run --release -p r3dp-perf -- python-client --rounds {} --seconds {}`: {} rounds, \
-         each one run per source (order alternating), realtime, random weights, 2 × 3 × 126 × 224 \
-         frames at 10 Hz. From the fast encoder's HDR histograms, merged per source over the \
-         rounds.\n",
+         each one run per source (order alternating), realtime, random weights, {geometry}. \
+         From the fast encoder's HDR histograms, merged per source over the rounds.\n",
         a.rounds, a.seconds, a.rounds
     );
     let _ = writeln!(
@@ -253,13 +266,12 @@ fn render(
         "\nPython `FramePublisher.send`, {} calls (frames the Python client sent: {}; exact \
          percentiles over every call):\n\n\
          | part | p50 | p99 | max |\n|---|---|---|---|\n\
-         | until the sample is handed over (checks, loan, the copy of the {} pixel bytes into \
-         shared memory, header) | {} | {} | {} |\n\
+         | until the sample is handed over (checks, loan, the copy of the pixels into shared \
+         memory, header) | {} | {} | {} |\n\
          | the whole call (… then send and the wake-up of the four readers, which may preempt \
          the caller on this 2-core VM) | {} | {} | {} |",
         send_ns.len(),
         frames[1],
-        2 * 3 * 126 * 224,
         ms(pct(prepare_ns, 0.5)),
         ms(pct(prepare_ns, 0.99)),
         ms(prepare_ns.last().copied().unwrap_or(0) as f64),

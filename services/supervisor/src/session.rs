@@ -114,6 +114,14 @@ fn put<H: WireHeader>(
     Ok(n)
 }
 
+/// The Foxglove view is a second copy for people: a failure there is logged, and the session (the
+/// wire channels) goes on.
+fn foxglove_failed(r: Result<(), Error>) {
+    if let Err(e) = r {
+        tracing::warn!(error = %e, "recording: a Foxglove message was not written");
+    }
+}
+
 /// Camera names for Foxglove: the simulator's two (head, front), else `view<i>`.
 fn view_names(views: u32) -> Vec<String> {
     match views {
@@ -163,6 +171,7 @@ fn foxglove_frame(
     fx.write_frame(
         w,
         t,
+        h.t_capture_ns,
         h.frame_id,
         h.width,
         h.height,
@@ -234,22 +243,26 @@ impl Recorder {
             let none = |_: &mut Writer, _, _: &TensorHeader, _: &[u8]| Ok(());
             loop {
                 let f = put(&mut w, ids[0], &mut subs.0, |w, t, h, p| {
-                    foxglove_frame(&mut fox, w, t, h, p)
+                    foxglove_failed(foxglove_frame(&mut fox, w, t, h, p));
+                    Ok(())
                 })?;
                 progress2.frames.fetch_add(f, Ordering::Relaxed);
                 let mut n = f;
                 n += put(&mut w, ids[1], &mut subs.1, none)?;
                 n += put(&mut w, ids[2], &mut subs.2, none)?;
                 n += put(&mut w, ids[3], &mut subs.3, none)?;
-                let a = put(&mut w, ids[4], &mut subs.4, |w, t, h, p| match &fox {
-                    Some(fx) => {
-                        let steps: Vec<f32> = p
+                let a = put(&mut w, ids[4], &mut subs.4, |w, t, h, p| {
+                    if let Some(fx) = &fox {
+                        let n = h.horizon as usize * h.action_dim as usize * 4;
+                        let steps: Vec<f32> = p[..n.min(p.len())]
                             .chunks_exact(4)
                             .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
                             .collect();
-                        Ok(fx.write_actions(w, t, h.obs_frame_id, h.action_dim as usize, &steps)?)
+                        let dim = h.action_dim as usize;
+                        let r = fx.write_actions(w, t, h.t_obs_ns, h.obs_frame_id, dim, &steps);
+                        foxglove_failed(r.map_err(Error::from));
                     }
-                    None => Ok(()),
+                    Ok(())
                 })?;
                 progress2.actions.fetch_add(a, Ordering::Relaxed);
                 n += a;

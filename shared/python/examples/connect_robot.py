@@ -8,6 +8,7 @@ proprio vector; apply() executes one step of a chunk.
 """
 
 import argparse
+import tomllib
 
 from r3dp_client import ActionSubscriber, FramePublisher
 from r3dp_client.env import PipelineEnv, ToyRobot
@@ -21,9 +22,11 @@ args = ap.parse_args()
 
 frames = FramePublisher.from_config(args.resolved)
 actions = ActionSubscriber.from_config(args.resolved)
-frames.wait_for_subscribers(4)  # slow encoder, fast encoder, fuser, the camera node's watcher
+frames.wait_for_pipeline()  # slow encoder, fast encoder, fuser, the camera node's watcher
+with open(args.resolved, "rb") as f:
+    n_action_steps = tomllib.load(f)["pipeline"]["n_action_steps"]
 robot = ToyRobot(frames.height, frames.width, frames.views)
-env = PipelineEnv(robot, frames, actions, max_steps=args.steps)
+env = PipelineEnv(robot, frames, actions, n_action_steps=n_action_steps, max_steps=args.steps)
 for episode in range(args.episodes):
     obs, info = env.reset(seed=episode)
     truncated = False

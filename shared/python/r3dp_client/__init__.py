@@ -4,7 +4,7 @@ over the pipeline's own iceoryx2 shared memory.
     from r3dp_client import FramePublisher, ActionSubscriber
     frames = FramePublisher.from_config("runs/external/resolved.toml")
     actions = ActionSubscriber.from_config("runs/external/resolved.toml")
-    frames.wait_for_subscribers(4)
+    frames.wait_for_pipeline()
     frame_id = frames.send(images, K, T_cw, proprio)
     chunk = actions.next()          # chunk.obs_frame_id == frame_id, chunk.actions [8, 10]
 """

@@ -16,6 +16,7 @@ received sample (no copy) for as long as you hold it.
 import ctypes
 import os
 import stat
+import string
 import time
 
 import iceoryx2 as iox2
@@ -58,20 +59,22 @@ def shm_prefix(namespace):
 
 
 def runtime_root():
-    """``$R3DP_RUNTIME_DIR``, else ``${TMPDIR:-/tmp}/r3dp-<euid>`` (as the Rust transport)."""
+    """``$R3DP_RUNTIME_DIR``, else ``$TMPDIR/r3dp-<euid>`` (``/tmp`` without ``TMPDIR``), as the
+    Rust transport (``std::env::temp_dir``) has it."""
     root = os.environ.get("R3DP_RUNTIME_DIR")
-    if root:
+    if root is not None:
         return root
-    return os.path.join(os.environ.get("TMPDIR") or "/tmp", f"r3dp-{os.geteuid()}")
+    return os.path.join(os.environ.get("TMPDIR", "/tmp"), f"r3dp-{os.geteuid()}")
 
 
 def check_namespace(namespace):
     """Raises ``ValueError`` unless ``namespace`` is 1–32 of ``[a-z0-9_-]`` starting alphanumeric."""
+    allowed = string.ascii_lowercase + string.digits
     ok = (
         isinstance(namespace, str)
         and 1 <= len(namespace) <= wire.MAX_NAMESPACE_LEN
-        and all(c.islower() and c.isascii() or c.isdigit() or c in "_-" for c in namespace)
-        and namespace[0].isalnum()
+        and all(c in allowed or c in "_-" for c in namespace)
+        and namespace[0] in allowed
     )
     if not ok:
         raise ValueError(
@@ -80,11 +83,20 @@ def check_namespace(namespace):
         )
 
 
-def _private_dir(path):
-    os.makedirs(path, mode=0o700, exist_ok=True)
+def _private_dir(path, sticky_ok=False):
+    """The checks of ``shared/transport/src/access.rs``: a real folder of this user's, not
+    writable by group or others — or, for the folder above the namespace's, a sticky shared one
+    like ``/tmp``, where no one else can rename or remove what is ours."""
+    try:
+        os.makedirs(path, mode=0o700, exist_ok=True)
+    except OSError as e:
+        raise R3dpError(f"cannot create the runtime folder {path}: {e} (set R3DP_RUNTIME_DIR to "
+                        "a writable folder)") from e
     st = os.lstat(path)
     if stat.S_ISLNK(st.st_mode) or not stat.S_ISDIR(st.st_mode):
         raise R3dpError(f"{path} is not a real folder; the runtime folder must be one")
+    if sticky_ok and st.st_mode & stat.S_ISVTX:
+        return
     if st.st_uid != os.geteuid():
         raise R3dpError(f"{path} belongs to uid {st.st_uid}, not to this user")
     if st.st_mode & 0o022:
@@ -102,7 +114,13 @@ class Connection:
         self.namespace = namespace
         base = runtime_root()
         root = os.path.join(base, namespace)
-        _private_dir(base)
+        if len(root) + 1 + len(shm_prefix(namespace)) > wire.MAX_ROOT_AND_PREFIX:
+            raise R3dpError(
+                f"runtime folder {root!r} is too long: iceoryx2's socket paths allow "
+                f"{wire.MAX_ROOT_AND_PREFIX - len(shm_prefix(namespace))} bytes of folder (set "
+                "R3DP_RUNTIME_DIR to a shorter path)"
+            )
+        _private_dir(base, sticky_ok=True)
         _private_dir(root)
         cfg = iox2.config.default()
         g = cfg.global_cfg
@@ -145,9 +163,9 @@ class Connection:
                 builder.enable_safe_overflow(safe_overflow)
                 .subscriber_max_buffer_size(buffer)
                 .history_size(history)
-                .subscriber_max_borrowed_samples(2)
+                .subscriber_max_borrowed_samples(wire.SUBSCRIBER_MAX_BORROWED_SAMPLES)
                 .max_subscribers(subscribers)
-                .max_publishers(1)
+                .max_publishers(wire.MAX_PUBLISHERS)
                 .open_or_create()
             )
         except Exception as e:  # iceoryx2 raises its own exception types
@@ -158,8 +176,8 @@ class Connection:
         event = (
             self.node.service_builder(name)
             .event()
-            .notifier_created_event(iox2.EventId.new(1))
-            .max_notifiers(2)
+            .notifier_created_event(iox2.EventId.new(wire.NOTIFIER_CREATED_EVENT))
+            .max_notifiers(wire.MAX_NOTIFIERS)
             .max_listeners(subscribers + 1)
             .open_or_create()
         )
@@ -181,9 +199,13 @@ class FramePublisher:
 
     ``views``, ``height``, ``width`` and ``proprio_dim`` must be the pipeline's (``[pipeline]`` of
     its config; :meth:`from_config` reads them). Frame ids continue across restarts of the
-    client: the first id is ``generation · 2**32`` with ``generation`` the seconds since boot, so a
-    restarted client's frames never look older than its predecessor's to the pipeline (the fast
-    encoder keys its state on frame ids).
+    client: the first id is ``generation · 2**32`` with ``generation`` the CLOCK_MONOTONIC time in
+    units of 2**26 ns (67 ms), so a client restarted later never numbers its frames below its
+    predecessor's (the fast encoder keys its state on frame ids).
+
+    Lossless streams (lockstep, naive): ``send`` waits while a reader's buffer (4 frames) is full,
+    as the Rust camera does — inside iceoryx2, where Ctrl-C is not seen. Send a frame, then wait
+    for its chunk (what :class:`r3dp_client.env.PipelineEnv` does), and the buffers never fill.
     """
 
     def __init__(self, namespace, *, views, height, width, proprio_dim, mode="realtime",
@@ -204,7 +226,7 @@ class FramePublisher:
             self._pubsub.publisher_builder()
             .initial_max_slice_len(self._blocks)
             .allocation_strategy(iox2.AllocationStrategy.Static)
-            .max_loaned_samples(2)
+            .max_loaned_samples(wire.PUBLISHER_MAX_LOANED_SAMPLES)
         )
         if self.lossless:
             builder = builder.backpressure_strategy(iox2.BackpressureStrategy.RetryUntilDelivered)
@@ -218,12 +240,15 @@ class FramePublisher:
         self._notifier = event.notifier_builder().create()
         self._event = event
         if first_frame_id is None:
-            first_frame_id = (monotonic_ns() // 1_000_000_000) * wire.GENERATION_FRAMES
+            first_frame_id = ((monotonic_ns() >> 26) & 0xFFFFFFFF) * wire.GENERATION_FRAMES
         self.next_frame_id = first_frame_id
         self.episode_frame = 0
         #: CLOCK_MONOTONIC time the last frame was handed over (its ``meta.t_send_ns``).
         self.last_t_send_ns = None
         self._seq = 0
+        #: Samples that missed a reader which existed but had not connected yet (as the Rust
+        #: publisher's ``unreached``).
+        self.unreached = 0
         self._pixels = views * 3 * height * width
         self._proprio_at = wire.proprio_offset(views, height, width)
 
@@ -241,10 +266,18 @@ class FramePublisher:
         """Frame readers the stream has now."""
         return self._pubsub.dynamic_config.number_of_subscribers
 
+    def wait_for_pipeline(self, timeout=120.0):
+        """Waits until the pipeline's frame readers are there: 4 (slow encoder, fast encoder, fuser,
+        the camera node's watcher), 3 in inline mode. The supervisor starts readers before
+        writers and the camera node last, so with a recorder (which subscribes first) the count
+        is reached once every encoder has subscribed."""
+        self.wait_for_subscribers(3 if self.mode == "inline" else 4, timeout)
+
     def wait_for_subscribers(self, n, timeout=120.0):
         """Waits until the stream has ``n`` readers — realtime and lockstep: 4 (slow encoder, fast
         encoder, fuser, the camera node's watcher), inline: 3, one more when recording — then
-        gives them 150 ms to connect. Raises :class:`PipelineNotRunning` after ``timeout`` s."""
+        gives them 150 ms to connect. Raises :class:`PipelineNotRunning` after ``timeout`` s.
+        :meth:`wait_for_pipeline` knows ``n``."""
         deadline = time.monotonic() + timeout
         while self.subscriber_count() < n:
             if time.monotonic() > deadline:
@@ -281,6 +314,8 @@ class FramePublisher:
         pipeline stage reads the stream.
         """
         t_call = monotonic_ns()
+        if self._publisher is None:
+            raise R3dpError("this FramePublisher is closed")
         V, H, W = self.views, self.height, self.width
         if not isinstance(images, np.ndarray):
             raise FrameError(f"images: expected a numpy array, got {type(images).__name__}")
@@ -308,7 +343,10 @@ class FramePublisher:
         if proprio is None:
             proprio = np.zeros(self.proprio_dim, np.float32)
         self._check("proprio", proprio, (self.proprio_dim,), "fiu")
-        if self.subscriber_count() == 0:
+        if t_capture_ns is not None and not 0 <= int(t_capture_ns) < 1 << 64:
+            raise FrameError(f"t_capture_ns = {t_capture_ns}: expected CLOCK_MONOTONIC ns (0..2**64)")
+        readers = self.subscriber_count()
+        if readers == 0:
             raise PipelineNotRunning(
                 f"no frame reader in namespace {self.conn.namespace!r}: start the pipeline "
                 "(`r3dp up CONFIG` with source = \"external\")"
@@ -345,7 +383,9 @@ class FramePublisher:
         m.seq = self._seq
         m.payload_bytes = self.payload_bytes
         m.t_send_ns = self.last_t_send_ns = monotonic_ns()
-        sample.assume_init().send()
+        reached = sample.assume_init().send()
+        if isinstance(reached, int) and self.lossless and reached < readers:
+            self.unreached += 1
         self._notifier.notify()
         self._seq += 1
         self.next_frame_id += 1
@@ -367,15 +407,18 @@ def kinds_text(kinds):
 
 
 class Chunk:
-    """One received action chunk. ``actions`` is a ``[horizon, action_dim]`` float32 view of the
-    sample in shared memory, valid while the chunk is held (a subscriber may hold 2 at once);
-    :meth:`release` gives it back early, ``actions.copy()`` keeps the values."""
+    """One received action chunk. ``actions`` is a read-only ``[horizon, action_dim]`` float32
+    view of the sample in shared memory (no copy). The view keeps the sample borrowed for as long
+    as it (or any array derived from it without a copy) lives, and a subscriber may borrow 2
+    samples at once: :meth:`release` drops the chunk's own references; ``actions.copy()`` keeps
+    the values without holding the sample."""
 
     __slots__ = ("obs_frame_id", "t_obs_ns", "dt_ns", "horizon", "action_dim", "stage_done_ns",
                  "seq", "t_send_ns", "t_received_ns", "actions", "_header", "_sample")
 
     def __init__(self, sample, header, actions, t_received_ns):
         self._sample = sample
+        # A copy (128 bytes): a view of the header would keep the sample borrowed.
         self._header = header
         self.obs_frame_id = header.obs_frame_id
         self.t_obs_ns = header.t_obs_ns
@@ -399,19 +442,16 @@ class Chunk:
                                 chunk_steps)
 
     def step_due(self, now_ns=None):
-        """Receding execution: the index of the step due now (the newest whose time has come),
-        or ``None`` once the whole chunk is past."""
-        k = self.stale_steps(now_ns) - 1
-        if now_ns is None:
-            now_ns = monotonic_ns()
-        if k < 0:
-            return 0
+        """Receding execution: the index of the step due now (the newest whose time has come; 0
+        before the observation time), or ``None`` once the whole chunk is past."""
+        now_ns = monotonic_ns() if now_ns is None else now_ns
         if self.step_time_ns(self.horizon) <= now_ns:
             return None
-        return k
+        return max(self.stale_steps(now_ns) - 1, 0)
 
     def release(self):
-        """Gives the sample back to the pipeline; ``actions`` is invalid afterwards."""
+        """Drops this chunk's references to the sample (its header stays readable): the sample
+        goes back to the pipeline once no array made from ``actions`` without a copy is alive."""
         self.actions = None
         self._sample = None
 
@@ -448,8 +488,12 @@ class ActionSubscriber:
         if sample is None:
             return None
         now = monotonic_ns()
-        h = sample.user_header().contents
+        h = wire.ActionChunkHeader.from_buffer_copy(sample.user_header().contents)
         m = h.meta
+        # A sequence number at or below the last one is a new publisher (a restarted policy).
+        if self._last_seq is not None and m.seq > self._last_seq + 1:
+            self.dropped += m.seq - self._last_seq - 1
+        self._last_seq = m.seq
         if m.schema_version != wire.SCHEMA_VERSION:
             raise WireError(
                 f"ActionChunkHeader: schema version {m.schema_version}, this client speaks "
@@ -464,12 +508,12 @@ class ActionSubscriber:
                 f"ActionChunkHeader: payload has {min(have, m.payload_bytes)} bytes, header "
                 f"describes {need}"
             )
-        if self._last_seq is not None and m.seq > self._last_seq + 1:
-            self.dropped += m.seq - self._last_seq - 1
-        self._last_seq = m.seq
-        actions = np.ctypeslib.as_array(
-            (ctypes.c_float * (h.horizon * h.action_dim)).from_address(sample.payload_ptr)
-        ).reshape(h.horizon, h.action_dim)
+        # The array's base is this ctypes view, which holds the sample: the numpy view cannot
+        # outlive the shared-memory chunk it reads.
+        view = (ctypes.c_float * (h.horizon * h.action_dim)).from_address(sample.payload_ptr)
+        view._r3dp_sample = sample
+        actions = np.ctypeslib.as_array(view).reshape(h.horizon, h.action_dim)
+        actions.flags.writeable = False
         self.received += 1
         return Chunk(sample, h, actions, now)
 

@@ -23,6 +23,17 @@ MAX_NAMESPACE_LEN = 32
 BLOCK = 64
 BLOCK_TYPE_NAME = "r3dp.Block64"
 
+#: The proprio floats start at the pixels rounded up to this many bytes.
+FRAME_PROPRIO_ALIGN = 8
+#: iceoryx2 settings of every stream's services (``shared/transport/src/context.rs``).
+MAX_PUBLISHERS = 1
+SUBSCRIBER_MAX_BORROWED_SAMPLES = 2
+PUBLISHER_MAX_LOANED_SAMPLES = 2
+NOTIFIER_CREATED_EVENT = 1
+MAX_NOTIFIERS = 2
+#: Longest runtime folder + shared-memory prefix iceoryx2's socket paths allow.
+MAX_ROOT_AND_PREFIX = 62
+
 PIXEL_FORMAT = {"rgb8_planar": 1, "rgb8": 2}
 DTYPE = {"f32": 1, "f16": 2, "bf16": 3, "u8": 4}
 TENSOR_KIND = {"s3df": 1, "r3df": 2, "fused": 3}
@@ -146,7 +157,8 @@ def frame_payload_bytes(views, height, width, proprio_len):
 def proprio_offset(views, height, width):
     """Offset of the proprio floats: the pixels rounded up to 8 bytes."""
     pixels = views * height * width * 3
-    return (pixels + 7) // 8 * 8
+    a = FRAME_PROPRIO_ALIGN
+    return (pixels + a - 1) // a * a
 
 
 def stale_steps(header, now_ns, chunk_steps=None):

@@ -34,10 +34,9 @@ class LayoutTest(unittest.TestCase):
         d = self.desc
         self.assertEqual(wire.SCHEMA_VERSION, d["schema_version"])
         for name, value in d["constants"].items():
-            if name == "FRAME_PROPRIO_ALIGN":
-                self.assertEqual(wire.proprio_offset(1, 1, 3), 16)  # 9 pixel bytes → 16
-                continue
             self.assertEqual(getattr(wire, name), value, name)
+        self.assertEqual(wire.proprio_offset(1, 1, 3), 16)  # 9 pixel bytes → 16
+        self.assertEqual(wire.MAX_ROOT_AND_PREFIX, d["runtime"]["max_root_and_prefix_bytes"])
         self.assertEqual(wire.PIXEL_FORMAT, d["pixel_format"])
         self.assertEqual(wire.DTYPE, d["dtype"])
         self.assertEqual(wire.TENSOR_KIND, d["tensor_kind"])
@@ -80,11 +79,16 @@ class LayoutTest(unittest.TestCase):
                     rt["enable_safe_overflow"]))
         det = self.desc["deterministic_delivery"]
         self.assertEqual(wire.DETERMINISTIC_DELIVERY, (det["kind"], det["depth"]))
+        # The constants the client opens its services with.
         svc = self.desc["service"]
         self.assertEqual((svc["max_publishers"], svc["subscriber_max_borrowed_samples"],
-                          svc["publisher_max_loaned_samples"]), (1, 2, 2))
+                          svc["publisher_max_loaned_samples"]),
+                         (wire.MAX_PUBLISHERS, wire.SUBSCRIBER_MAX_BORROWED_SAMPLES,
+                          wire.PUBLISHER_MAX_LOANED_SAMPLES))
         self.assertEqual((svc["event"]["notifier_created_event"], svc["event"]["max_notifiers"]),
-                         (1, 2))
+                         (wire.NOTIFIER_CREATED_EVENT, wire.MAX_NOTIFIERS))
+        self.assertEqual(svc["event"]["max_listeners"], "max_subscribers + 1")
+        self.assertEqual(self.desc["payload_element"]["type_variant"], "dynamic")
 
     def test_prefix_rule(self):
         fnv = self.desc["runtime"]["fnv1a32"]
@@ -94,6 +98,10 @@ class LayoutTest(unittest.TestCase):
         self.assertEqual(client._fnv1a32(b"a"), 0xE40C292C)
         p = client.shm_prefix("demo")
         self.assertRegex(p, r"^r3dp[0-9a-f]{8}_$")
+        for bad in ("", "Upper", "-lead", "sl/ash", "x" * 33, "caf\u00e9", "a\u00b2"):
+            with self.assertRaises(ValueError, msg=bad):
+                client.check_namespace(bad)
+        client.check_namespace("pipeline-1_a")
 
 
 class StaleStepTest(unittest.TestCase):

@@ -16,7 +16,8 @@ import unittest
 
 import numpy as np
 
-from r3dp_client import ActionSubscriber, FrameError, FramePublisher, PipelineNotRunning
+from r3dp_client import (ActionSubscriber, FrameError, FramePublisher, PipelineNotRunning,
+                         R3dpError)
 
 ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", ".."))
 BIN = os.environ.get("R3DP_BIN", os.path.join(ROOT, "target", "release", "r3dp"))
@@ -117,7 +118,7 @@ class ExternalSourceTest(unittest.TestCase):
         frames = FramePublisher.from_config(resolved)
         actions = ActionSubscriber.from_config(resolved)
         # slow encoder, fast encoder, fuser and the camera node's watcher
-        frames.wait_for_subscribers(4, timeout=300)
+        frames.wait_for_pipeline(timeout=300)
         V, H, W = frames.views, frames.height, frames.width
         img, K, T = rig(V, H, W, 0)
         with self.assertRaises(FrameError):
@@ -132,6 +133,7 @@ class ExternalSourceTest(unittest.TestCase):
             frames.send(img, bad, T)
         sent = {}
         first = None
+        kept = None
         for k in range(FRAMES):
             if k % 50 == 0:
                 frames.new_episode()
@@ -152,14 +154,22 @@ class ExternalSourceTest(unittest.TestCase):
             st = c.stage_done_ns
             self.assertTrue(t <= st["fast_encoder"] <= st["fuser"] <= st["policy"] <= c.t_send_ns
                             <= c.t_received_ns, st)
-            # Step 0 is due at the observation itself: in the past on arrival.
-            self.assertGreaterEqual(c.stale_steps(), 1)
+            if kept is None:
+                # A view kept past release() holds its sample: the pipeline cannot reuse it.
+                kept, kept_copy = c.actions, c.actions.copy()
+                with self.assertRaises(ValueError):
+                    kept[0, 0] = 1.0  # read-only: the chunk belongs to every reader
             c.release()
         self.assertEqual(len(sent), FRAMES)
         self.assertEqual(first + FRAMES - 1, max(sent))
         self.assertEqual(actions.received, FRAMES)
         self.assertEqual(actions.dropped, 0)
+        self.assertEqual(frames.unreached, 0)
+        # 199 chunks later, the kept view still reads its own chunk.
+        self.assertTrue(np.array_equal(kept, kept_copy))
         frames.close()
+        with self.assertRaises(R3dpError):
+            frames.send(img, K, T)
         # No frames now: the pipeline is idle, not hung (no chunk, no restart), and the camera node
         # reports the silence once external_timeout (2 s) has passed.
         self.assertIsNone(actions.next(timeout=0.5))

@@ -20,7 +20,7 @@ pub const RAW_IMAGE_SCHEMA: &str = r#"{"title":"foxglove.RawImage","type":"objec
 /// Foxglove's `CameraCalibration` as a JSON schema.
 pub const CAMERA_CALIBRATION_SCHEMA: &str = r#"{"title":"foxglove.CameraCalibration","type":"object","properties":{"timestamp":{"type":"object","properties":{"sec":{"type":"integer"},"nsec":{"type":"integer"}}},"frame_id":{"type":"string"},"width":{"type":"integer"},"height":{"type":"integer"},"distortion_model":{"type":"string"},"D":{"type":"array","items":{"type":"number"}},"K":{"type":"array","items":{"type":"number"}},"R":{"type":"array","items":{"type":"number"}},"P":{"type":"array","items":{"type":"number"}}}}"#;
 /// A vector of named values at a time (actions, proprio).
-pub const VECTOR_SCHEMA: &str = r#"{"title":"r3dp.Vector","type":"object","properties":{"timestamp":{"type":"object","properties":{"sec":{"type":"integer"},"nsec":{"type":"integer"}}},"frame_id":{"type":"integer"},"names":{"type":"array","items":{"type":"string"}},"values":{"type":"array","items":{"type":"number"}},"steps":{"type":"array","items":{"type":"array","items":{"type":"number"}}}}}"#;
+pub const VECTOR_SCHEMA: &str = r#"{"title":"r3dp.Vector","type":"object","properties":{"timestamp":{"type":"object","properties":{"sec":{"type":"integer"},"nsec":{"type":"integer"}}},"frame_id":{"type":"string"},"names":{"type":"array","items":{"type":"string"}},"values":{"type":"array","items":{"type":"number"}},"steps":{"type":"array","items":{"type":"array","items":{"type":"number"}}}}}"#;
 
 /// The names of the simulator's action and proprio values, per arm.
 pub const ARM_VALUES: [&str; 5] = ["x", "y", "z", "yaw", "grip"];
@@ -110,13 +110,16 @@ impl Channels {
         }
     }
 
-    /// One frame: every view's planar RGB8 (`[3, H, W]` each, view-major in `planar`) as a PNG,
-    /// its calibration `k` (row-major 3×3 per view), and the proprio values.
+    /// One frame, logged at `log_time` and stamped with its capture time `stamp_ns`: every view's
+    /// planar RGB8 (`[3, H, W]` each, view-major in `planar`) as a PNG, its calibration `k`
+    /// (row-major 3×3 per view), and the proprio values. `frame_id` is written as a string (a
+    /// restarted camera's ids pass 2⁵³, past what a JSON reader's doubles hold exactly).
     #[allow(clippy::too_many_arguments)]
     pub fn write_frame(
         &self,
         w: &mut Writer,
         log_time: u64,
+        stamp_ns: u64,
         frame_id: u64,
         width: u32,
         height: u32,
@@ -131,7 +134,7 @@ impl Channels {
             };
             let png = encode_png_rgb(width, height, rgb)?;
             let msg = serde_json::json!({
-                "timestamp": stamp(log_time),
+                "timestamp": stamp(stamp_ns),
                 "frame_id": name,
                 "format": "png",
                 "data": b64(&png),
@@ -139,7 +142,7 @@ impl Channels {
             w.write(self.images[v], log_time, msg.to_string().as_bytes())?;
             if let Some(k) = k.get(v) {
                 let msg = serde_json::json!({
-                    "timestamp": stamp(log_time),
+                    "timestamp": stamp(stamp_ns),
                     "frame_id": name,
                     "width": width,
                     "height": height,
@@ -153,15 +156,16 @@ impl Channels {
             }
         }
         let msg = serde_json::json!({
-            "timestamp": stamp(log_time),
-            "frame_id": frame_id,
+            "timestamp": stamp(stamp_ns),
+            "frame_id": frame_id.to_string(),
             "names": self.names(proprio.len()),
             "values": proprio,
         });
         w.write(self.proprio, log_time, msg.to_string().as_bytes())
     }
 
-    /// Depth of one frame, `[V, H, W]` in millimetres-like units of `unit_m` metres, as `16UC1`.
+    /// Depth of one frame, `[V, H, W]` little-endian `u16` (the episode's `/depth` unit, 0.1 mm), as
+    /// `16UC1`.
     pub fn write_depth(
         &self,
         w: &mut Writer,
@@ -191,12 +195,14 @@ impl Channels {
         Ok(())
     }
 
-    /// An action: one step (`values`), or a chunk (`steps`, step-major `dim` values each; its first
-    /// step is also `values`, the one due at the observation).
+    /// An action stamped `stamp_ns` (its observation's time): one step (`values`), or a chunk
+    /// (`steps`, step-major `dim` values each; its first step is also `values`, the one due at the
+    /// observation).
     pub fn write_actions(
         &self,
         w: &mut Writer,
         log_time: u64,
+        stamp_ns: u64,
         frame_id: u64,
         dim: usize,
         steps: &[f32],
@@ -204,8 +210,8 @@ impl Channels {
         let dim = dim.max(1);
         let rows: Vec<&[f32]> = steps.chunks_exact(dim).collect();
         let mut msg = serde_json::json!({
-            "timestamp": stamp(log_time),
-            "frame_id": frame_id,
+            "timestamp": stamp(stamp_ns),
+            "frame_id": frame_id.to_string(),
             "names": self.names(dim),
             "values": rows.first().copied().unwrap_or(&[]),
         });

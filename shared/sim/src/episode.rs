@@ -139,6 +139,7 @@ pub fn record(
         fox.write_frame(
             &mut w,
             t,
+            h.t_capture_ns,
             id,
             h.width,
             h.height,
@@ -163,7 +164,7 @@ pub fn record(
         }
         let a = expert.act(&env.world);
         w.write(actions, t, bytemuck::cast_slice(&a))?;
-        fox.write_actions(&mut w, t, id, ACTION_DIM, &a)?;
+        fox.write_actions(&mut w, t, t, id, ACTION_DIM, &a)?;
         env.step(&a)?;
         success = env.success();
         id += 1;

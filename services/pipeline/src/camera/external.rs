@@ -2,8 +2,8 @@
 //! client (`shared/python/`), a robot's driver — and executes the action chunks. The camera node
 //! then only watches, so that the supervisor and `r3dp check` treat the pipeline as with any other
 //! source: it is ready at once (heartbeating, so a pipeline waiting for its robot is not a hang),
-//! warns when no frame has come for `camera.external_timeout` seconds (a count, not a failure: a
-//! robot may pause), and counts frames, sequence gaps, chunks and stale steps with the same rule as
+//! says so when no first frame has come after `camera.external_timeout` seconds, warns when frames
+//! stop for that long (a silence: a count, not a failure — a robot may pause), and counts frames, sequence gaps, chunks and stale steps with the same rule as
 //! the camera ([`crate::wire::stale_steps`]) — what the external executor will have seen.
 
 use super::CameraArgs;
@@ -32,7 +32,7 @@ pub struct Watch {
     pub executed: u64,
     /// Steps already due when their chunk arrived (skipped).
     pub stale: u64,
-    /// Silences of `external_timeout` or longer.
+    /// Silences of `external_timeout` or longer after the first frame.
     pub silences: u64,
     /// The longest gap between two frames, seconds.
     pub longest_gap_s: f64,
@@ -83,12 +83,24 @@ pub fn run(a: &CameraArgs, s: Service) -> Result<()> {
     let chunk_steps = (p.execution == Execution::Chunk).then_some(p.n_action_steps);
     let timeout = Duration::from_secs_f64(p.camera.external_timeout);
     let mut w = Watch::default();
+    let started = Instant::now();
     let mut last_frame = Instant::now();
-    let mut silent = false;
+    // A silence counts from the first frame on: before it the client may still be starting.
+    let (mut silent, mut told_waiting) = (false, false);
     while !shutdown::requested() && (a.frames == 0 || w.frames < a.frames) {
         lat.tick();
         wait_any(&[&frames, &actions], Duration::from_millis(100))?;
-        while let Some(f) = frames.try_next()? {
+        loop {
+            // A malformed sample from the client is counted and skipped, not fatal.
+            let f = match frames.try_next() {
+                Ok(Some(f)) => f,
+                Ok(None) => break,
+                Err(e @ r3dp_transport::Error::BadSample { .. }) => {
+                    lat.reject(&anyhow::Error::from(e));
+                    continue;
+                }
+                Err(e) => return Err(e.into()),
+            };
             let h = f.header();
             if !lat.accept(p, h) {
                 continue;
@@ -104,7 +116,7 @@ pub fn run(a: &CameraArgs, s: Service) -> Result<()> {
             }
             last_frame = Instant::now();
             if let Some((_, prev)) = w.ids
-                && h.frame_id != prev + 1
+                && prev.checked_add(1) != Some(h.frame_id)
             {
                 w.id_jumps += 1;
             }
@@ -112,7 +124,16 @@ pub fn run(a: &CameraArgs, s: Service) -> Result<()> {
             w.frames += 1;
             lat.produced += 1;
         }
-        while let Some(c) = actions.try_next()? {
+        loop {
+            let c = match actions.try_next() {
+                Ok(Some(c)) => c,
+                Ok(None) => break,
+                Err(e @ r3dp_transport::Error::BadSample { .. }) => {
+                    lat.reject(&anyhow::Error::from(e));
+                    continue;
+                }
+                Err(e) => return Err(e.into()),
+            };
             let h = c.header();
             let now = clock::monotonic_ns();
             lat.record_ns("action_latency", now.saturating_sub(h.t_obs_ns));
@@ -122,7 +143,17 @@ pub fn run(a: &CameraArgs, s: Service) -> Result<()> {
             w.executed += u64::from(span) - late;
             w.chunks += 1;
         }
-        if !silent && last_frame.elapsed() >= timeout {
+        if w.frames == 0 {
+            if !told_waiting && started.elapsed() >= timeout {
+                told_waiting = true;
+                tracing::info!(
+                    namespace = %p.namespace,
+                    "external source: waiting for the first frame (is the client publishing to \
+                     this namespace?)"
+                );
+                println!("external source: waiting for the first frame");
+            }
+        } else if !silent && last_frame.elapsed() >= timeout {
             silent = true;
             w.silences += 1;
             tracing::warn!(
