@@ -13,7 +13,7 @@ use crate::wire;
 use anyhow::Result;
 use r3dp_schemas::{ActionChunkHeader, FrameHeader, Stream, clock};
 use r3dp_settings::Execution;
-use r3dp_transport::{PortOptions, ReadMode, Transport, shutdown, wait_any};
+use r3dp_transport::{PortOptions, ReadMode, Received, Subscriber, Transport, shutdown, wait_any};
 use std::time::{Duration, Instant};
 
 /// What the watcher saw.
@@ -58,6 +58,21 @@ impl Watch {
     }
 }
 
+/// The next well-formed sample, if any: a malformed one from the client is counted as rejected and
+/// skipped, not fatal (the subscriber goes on after it).
+fn next_valid<H: r3dp_schemas::WireHeader>(
+    sub: &mut Subscriber<H>,
+    lat: &mut Monitor,
+) -> Result<Option<Received<H>>> {
+    loop {
+        match sub.try_next() {
+            Ok(r) => return Ok(r),
+            Err(e @ r3dp_transport::Error::BadSample { .. }) => lat.reject(&e.into()),
+            Err(e) => return Err(e.into()),
+        }
+    }
+}
+
 /// Watches until SIGTERM, or until `--frames` frames have come.
 pub fn run(a: &CameraArgs, s: Service) -> Result<()> {
     let p = &s.settings;
@@ -90,17 +105,7 @@ pub fn run(a: &CameraArgs, s: Service) -> Result<()> {
     while !shutdown::requested() && (a.frames == 0 || w.frames < a.frames) {
         lat.tick();
         wait_any(&[&frames, &actions], Duration::from_millis(100))?;
-        loop {
-            // A malformed sample from the client is counted and skipped, not fatal.
-            let f = match frames.try_next() {
-                Ok(Some(f)) => f,
-                Ok(None) => break,
-                Err(e @ r3dp_transport::Error::BadSample { .. }) => {
-                    lat.reject(&anyhow::Error::from(e));
-                    continue;
-                }
-                Err(e) => return Err(e.into()),
-            };
+        while let Some(f) = next_valid(&mut frames, &mut lat)? {
             let h = f.header();
             if !lat.accept(p, h) {
                 continue;
@@ -124,16 +129,7 @@ pub fn run(a: &CameraArgs, s: Service) -> Result<()> {
             w.frames += 1;
             lat.produced += 1;
         }
-        loop {
-            let c = match actions.try_next() {
-                Ok(Some(c)) => c,
-                Ok(None) => break,
-                Err(e @ r3dp_transport::Error::BadSample { .. }) => {
-                    lat.reject(&anyhow::Error::from(e));
-                    continue;
-                }
-                Err(e) => return Err(e.into()),
-            };
+        while let Some(c) = next_valid(&mut actions, &mut lat)? {
             let h = c.header();
             let now = clock::monotonic_ns();
             lat.record_ns("action_latency", now.saturating_sub(h.t_obs_ns));
