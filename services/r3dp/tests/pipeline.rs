@@ -914,11 +914,16 @@ fn after_a_camera_restart_the_fast_encoder_rebases_on_the_new_starts_key_frames(
         "R3DFs of the second start: {new:?} (ids restarted from 0?)"
     );
     // Every R3DF of the new start derives from one of its own key frames (the realtime fast
-    // encoder waits for it at the start's first frame), never from the old camera's. (Key frames
-    // are episode frames ≡ 0 mod τ; τ divides 2³², so their ids are too.)
+    // encoder waits for it at the start's first frame), never from the old camera's, and from
+    // none after it (an S3DF of a frame still queued waits for that frame) but the start's own,
+    // which may be later than its first frame when the fast encoder's queue is behind. (Key
+    // frames are episode frames ≡ 0 mod τ; τ divides 2³², so their ids are too.)
+    let start_key = new[0].1;
     assert!(
-        new.iter()
-            .all(|&(id, k)| k != u64::MAX && (first..=id).contains(&k) && k % tau == 0),
+        new.iter().all(|&(id, k)| k != u64::MAX
+            && k >= first
+            && (k <= id || k == start_key)
+            && k % tau == 0),
         "old key frame {old_key}; second start's (frame, key): {new:?}"
     );
     let stdout = p.stop();
