@@ -513,6 +513,7 @@ fn the_trained_bundle_executes_chunks_and_restarts_key_frames_at_every_episode()
         .unwrap_or_else(|| panic!("no camera report in: {cam}"));
     let chunks = count_before(line, "chunks");
     assert_eq!(chunks, frames, "{line}");
+    assert_eq!(count_before(line, "frames without a chunk"), 0, "{line}");
     assert_eq!(count_before(line, "steps executed"), 8 * chunks, "{line}");
     assert_eq!(count_before(line, "stale steps"), 0, "{line}");
     assert_eq!(count_before(line, "periods held pose"), 0, "{line}");
@@ -922,8 +923,9 @@ fn after_a_camera_restart_the_fast_encoder_rebases_on_the_new_starts_key_frames(
     assert!(
         new.iter().all(|&(id, k)| k != u64::MAX
             && k >= first
-            && (k <= id || k == start_key)
-            && k % tau == 0),
+            && (k <= id || (k == start_key && id < start_key))
+            && k % tau == 0)
+            && new.windows(2).all(|w| w[0].1 <= w[1].1),
         "old key frame {old_key}; second start's (frame, key): {new:?}"
     );
     let stdout = p.stop();

@@ -49,12 +49,26 @@ struct Executor {
     executed: u64,
     stale: u64,
     chunks: u64,
+    /// Frames of this start a chunk answered (each counted once, in the order they come — a chunk
+    /// older than the newest answered counts as none; chunks of an earlier start's frames are not
+    /// counted), so `sent − answered` frames never got one.
+    answered: u64,
+    /// This start's first frame id, and the newest frame a chunk answered.
+    first: u64,
+    newest: Option<u64>,
     /// Chunk execution: the steps of each chunk that are executed (`n_action_steps`).
     chunk_steps: Option<u32>,
 }
 
 impl Executor {
-    fn execute(&mut self, h: &ActionChunkHeader, sim_frame: Option<u64>, lat: &mut Monitor) {
+    /// Executes chunk `h`, frames below `sent` having been published.
+    fn execute(
+        &mut self,
+        h: &ActionChunkHeader,
+        sent: u64,
+        sim_frame: Option<u64>,
+        lat: &mut Monitor,
+    ) {
         let now = clock::monotonic_ns();
         lat.record_ns("action_latency", now.saturating_sub(h.t_obs_ns));
         let span = self.chunk_steps.map_or(h.horizon, |n| n.min(h.horizon));
@@ -69,6 +83,14 @@ impl Executor {
         self.stale += late;
         self.executed += u64::from(span) - late;
         self.chunks += 1;
+        // Only this start's frames: a late chunk of an earlier start (ids beyond ours when it ran
+        // without a generation) would otherwise mask every chunk after it.
+        if (self.first..sent).contains(&h.obs_frame_id)
+            && self.newest.is_none_or(|n| h.obs_frame_id > n)
+        {
+            self.answered += 1;
+            self.newest = Some(h.obs_frame_id);
+        }
     }
 }
 
@@ -97,7 +119,7 @@ impl Chunks {
         };
         let Some(c) = got else { return Ok(false) };
         let sim_frame = self.simulated.then(|| id.saturating_sub(1));
-        self.exec.execute(c.header(), sim_frame, lat);
+        self.exec.execute(c.header(), id, sim_frame, lat);
         source.offer(c.header(), c.payload(), lat);
         self.newest = self.newest.max(Some(c.header().obs_frame_id));
         Ok(true)
@@ -242,7 +264,10 @@ pub fn run(a: CameraArgs) -> Result<()> {
     let mut id = first;
     let mut chunks = Chunks {
         actions,
-        exec: Executor::default(),
+        exec: Executor {
+            first,
+            ..Executor::default()
+        },
         newest: None,
         simulated,
     };
@@ -320,7 +345,7 @@ pub fn run(a: CameraArgs) -> Result<()> {
     }
     // Execute the chunks still in flight for a moment, so the last frames' actions are counted.
     let until = Instant::now() + Duration::from_secs(2);
-    while !shutdown::requested() && Instant::now() < until && chunks.exec.chunks < id - first {
+    while !shutdown::requested() && Instant::now() < until && chunks.exec.answered < id - first {
         chunks.take(Some(Duration::from_millis(50)), id, &mut source, &mut lat)?;
     }
     let exec = &chunks.exec;
@@ -332,10 +357,11 @@ pub fn run(a: CameraArgs) -> Result<()> {
         println!("episodes — {}", e.line());
     }
     println!(
-        "sent {} frames (digest {:016x}); {} chunks, {} steps executed, {} stale steps skipped{}",
+        "sent {} frames (digest {:016x}); {} chunks, {} frames without a chunk, {} steps executed, {} stale steps skipped{}",
         id - first,
         digest.finish(),
         exec.chunks,
+        (id - first).saturating_sub(exec.answered),
         exec.executed,
         exec.stale,
         source.report()
