@@ -11,6 +11,7 @@
 mod faults;
 mod memory;
 mod models;
+mod peer;
 mod pipeline;
 mod plot;
 mod python_client;
@@ -36,6 +37,9 @@ enum Cmd {
     /// Per-frame latency of the fast-path models (TFPNet, ResNet + MVFF, 10-step DDIM) at CPU and
     /// paper presets, random weights.
     Models(models::Args),
+    /// The fast-path models against PyTorch eager on the same weights, inputs and cores
+    /// (`perf/pytorch/peer.py`; never in CI).
+    Peer(peer::Args),
     /// VGGT forward latency, effective GFLOP/s against measured matmul GFLOP/s, and peak RSS.
     Vggt(vggt::Args),
     /// The real pipeline through the supervisor: naive vs R3DP at each τ, own process and in line,
@@ -89,6 +93,7 @@ fn main() {
     let result: Result<()> = match Args::parse().cmd {
         Cmd::Transport(a) => transport::run(a),
         Cmd::Models(a) => models::run(a),
+        Cmd::Peer(a) => peer::run(a),
         Cmd::Vggt(a) => vggt::run(a),
         Cmd::TrainStep(a) => train_step::run(a),
         Cmd::Sim(a) => sim::run(a),
