@@ -307,7 +307,7 @@ pub fn run(a: Args) -> Result<()> {
             t["max_abs_ref"].as_f64().unwrap_or(f64::NAN),
         );
         // f32 sums in another order: ~1e-6 of the output's scale. Far more is another computation.
-        if !(diff <= 1e-4 * top.max(1.0)) {
+        if diff.is_nan() || diff > 1e-4 * top.max(1.0) {
             mismatched.push(format!("{name}: max |Δ| {diff:e} (outputs up to {top})"));
         }
         let (tp50, tmax) = (
