@@ -8,6 +8,7 @@
 //! iceoryx2 when `receive` returns it (the bytes are already in its address space), for the socket when
 //! `read_exact` has copied the last byte. Results come from HDR histograms.
 
+mod common;
 mod faults;
 mod memory;
 mod models;

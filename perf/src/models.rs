@@ -195,11 +195,7 @@ pub fn run(a: Args) -> Result<()> {
         a.threads >= 1 && a.iters >= 1,
         "--threads and --iters must be at least 1"
     );
-    // SAFETY: no other thread exists yet; candle reads these once, at its first operation.
-    unsafe {
-        std::env::set_var("RAYON_NUM_THREADS", a.threads.to_string());
-        std::env::set_var("CANDLE_NUM_THREADS", a.threads.to_string());
-    }
+    crate::common::set_threads(a.threads);
     let mut h = Histograms::new();
     run_preset(&cpu(), a.iters, &mut h).context("cpu preset")?;
     if a.paper {

@@ -93,11 +93,7 @@ pub fn run(a: Args) -> Result<()> {
         a.threads >= 1 && a.iters >= 1,
         "--threads and --iters must be at least 1"
     );
-    // SAFETY: no other thread exists yet; candle reads these once, at its first operation.
-    unsafe {
-        std::env::set_var("RAYON_NUM_THREADS", a.threads.to_string());
-        std::env::set_var("CANDLE_NUM_THREADS", a.threads.to_string());
-    }
+    crate::common::set_threads(a.threads);
     let dev = Device::Cpu;
     let meta = json(&a.policy)?;
     let m = &meta["model"];
@@ -248,36 +244,26 @@ pub fn run(a: Args) -> Result<()> {
     std::fs::rename(&tmp, &io_path)?;
 
     let script = Path::new("perf/pytorch/peer.py");
-    let out = std::process::Command::new(&a.python)
-        .arg(script)
-        .arg("--io")
-        .arg(&io_path)
-        .arg("--policy")
-        .arg(&a.policy)
-        .arg("--policy-json")
-        .arg(&pj)
-        .arg("--tfpnet")
-        .arg(&a.tfpnet)
-        .arg("--tfpnet-json")
-        .arg(a.tfpnet.with_extension("json"))
-        .args(["--threads", &a.threads.to_string()])
-        .args(["--iters", &a.iters.to_string()])
-        .output()
-        .with_context(|| {
-            format!(
-                "running {} {} (set it up as perf/pytorch/README.md says)",
-                a.python.display(),
-                script.display()
-            )
-        })?;
-    ensure!(
-        out.status.success(),
-        "{} failed: {}",
-        script.display(),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout)
-        .with_context(|| format!("{} printed no JSON", script.display()))?;
+    let v = crate::common::python_json(
+        &a.python,
+        script,
+        [
+            "--io".as_ref(),
+            io_path.as_os_str(),
+            "--policy".as_ref(),
+            a.policy.as_os_str(),
+            "--policy-json".as_ref(),
+            pj.as_os_str(),
+            "--tfpnet".as_ref(),
+            a.tfpnet.as_os_str(),
+            "--tfpnet-json".as_ref(),
+            a.tfpnet.with_extension("json").as_os_str(),
+            "--threads".as_ref(),
+            std::ffi::OsStr::new(&a.threads.to_string()),
+            "--iters".as_ref(),
+            std::ffi::OsStr::new(&a.iters.to_string()),
+        ],
+    )?;
     let torch_rate = v["matmul_gflops"].as_f64().unwrap_or(f64::NAN);
     let cmd = std::env::args().collect::<Vec<_>>().join(" ");
     let mut md = format!(

@@ -397,27 +397,16 @@ fn fmt_s(v: Option<f64>) -> String {
 /// PyTorch's p50 forward / backward / step for the ResNet + UNet case, by its own script.
 fn pytorch(a: &Args, threads: usize) -> Result<(f64, f64, f64, String, u64)> {
     let script = Path::new("perf/pytorch/train_step.py");
-    let out = std::process::Command::new(&a.python)
-        .arg(script)
-        .args(["--threads", &threads.to_string()])
-        .args(["--batch", &a.batch.to_string()])
-        .args(["--iters", &a.iters.to_string()])
-        .output()
-        .with_context(|| {
-            format!(
-                "running {} {} (set it up as perf/pytorch/README.md says)",
-                a.python.display(),
-                script.display()
-            )
-        })?;
-    ensure!(
-        out.status.success(),
-        "{} failed: {}",
-        script.display(),
-        String::from_utf8_lossy(&out.stderr)
+    let (t, b, i) = (
+        threads.to_string(),
+        a.batch.to_string(),
+        a.iters.to_string(),
     );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout)
-        .with_context(|| format!("{} printed no JSON", script.display()))?;
+    let v = crate::common::python_json(
+        &a.python,
+        script,
+        ["--threads", &t, "--batch", &b, "--iters", &i],
+    )?;
     let get = |k: &str| {
         v[k].as_f64()
             .with_context(|| format!("{} output lacks {k}", script.display()))

@@ -73,11 +73,7 @@ pub fn run(a: Args) -> Result<()> {
         a.iters >= 1 && a.threads >= 1,
         "--iters and --threads must be at least 1"
     );
-    // SAFETY: no other thread exists yet; candle reads these once, at its first operation.
-    unsafe {
-        std::env::set_var("RAYON_NUM_THREADS", a.threads.to_string());
-        std::env::set_var("CANDLE_NUM_THREADS", a.threads.to_string());
-    }
+    crate::common::set_threads(a.threads);
     let (cfg, h, w, name) = match a.preset {
         Preset::CpuSmall => (Config::cpu_small(), 126, 224, "vggt cpu-small, 2×126×224"),
         Preset::Vggt1b => (
