@@ -282,6 +282,11 @@ mod tests {
 
     /// Runs the expert on `seed`; returns the steps it took, or `None` on failure.
     fn run(task: Task, seed: u64) -> Option<u32> {
+        run_world(task, seed).0
+    }
+
+    /// [`run`], also returning the final world.
+    fn run_world(task: Task, seed: u64) -> (Option<u32>, World) {
         let mut w = task.spawn(seed);
         let mut e = Expert::new(task, &w);
         for step in 0..task.step_limit() {
@@ -292,10 +297,26 @@ mod tests {
             ];
             w.step(cmd, 0.1);
             if task.success(&w) {
-                return Some(step + 1);
+                return (Some(step + 1), w);
             }
         }
-        None
+        (None, w)
+    }
+
+    #[test]
+    fn the_expert_grasps_only_the_carried_block() {
+        for task in Task::ALL {
+            let (solved, w) = run_world(task, 3);
+            assert!(solved.is_some(), "{task}: expert failed seed 3");
+            let carried = task.carried_block();
+            for (b, h) in w.grasp_history.iter().enumerate() {
+                assert_eq!(h.is_empty(), b != carried, "{task}: block {b} grasps {h:?}");
+            }
+        }
+        assert_eq!(
+            Task::StackBlocks.spawn(0).blocks[Task::StackBlocks.carried_block()].color,
+            crate::world::Color::Black
+        );
     }
 
     #[test]

@@ -41,6 +41,15 @@ impl Task {
             })
     }
 
+    /// The block the task is about moving: the red one, or in stack-blocks the black one (index 1;
+    /// the red one is its base). Evaluation counts a grasp only of this block.
+    pub fn carried_block(self) -> usize {
+        match self {
+            Task::PickPlace | Task::Handover => 0,
+            Task::StackBlocks => 1,
+        }
+    }
+
     /// Control steps before an episode counts as failed.
     pub fn step_limit(self) -> u32 {
         match self {

@@ -44,8 +44,9 @@ pub struct EpisodeResult {
     pub inferences: u64,
     /// Observations that ran the teacher (every one for `dp-vggt*`, one in τ for `r3dp`).
     pub key_frames: u64,
-    /// The control step after which a gripper first held a block (`None`: it never grasped one),
-    /// which separates failures to grasp from failures to place.
+    /// The control step after which a gripper first held the task's carried block (`None`: never;
+    /// in stack-blocks a grasp of the red base block does not count), which separates failures to
+    /// grasp from failures to place.
     pub first_grasp_step: Option<u32>,
 }
 
@@ -61,7 +62,7 @@ pub struct Aggregate {
     pub avg_max_reward: f64,
     /// Mean steps of the successful episodes.
     pub avg_success_steps: Option<f64>,
-    /// Episodes in which some block was grasped, in percent.
+    /// Episodes in which the carried block was grasped, in percent.
     pub pc_grasped: f64,
     pub eval_s: f64,
     pub eval_ep_s: f64,
@@ -158,6 +159,7 @@ fn episode(
     let scale = net.info.model.image_scale;
     let mut inferences = 0u64;
     let mut first_grasp_step = None;
+    let carried = task.carried_block();
     let success = 'run: loop {
         if env.success() {
             break true;
@@ -190,7 +192,7 @@ fn episode(
             .enumerate()
         {
             env.step(a)?;
-            if first_grasp_step.is_none() && env.world.grasp_history.iter().any(|h| !h.is_empty()) {
+            if first_grasp_step.is_none() && !env.world.grasp_history[carried].is_empty() {
                 first_grasp_step = Some(env.steps);
             }
             if env.success() {
