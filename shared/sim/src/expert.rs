@@ -177,12 +177,12 @@ impl Expert {
         } else {
             Arm::Right
         };
-        let (arm, block) = match task {
-            Task::PickPlace => (side, 0),
-            Task::StackBlocks => (side, 1),
-            Task::Handover => (Arm::Left, 0),
+        let arm = match task {
+            Task::PickPlace | Task::StackBlocks => side,
+            Task::Handover => Arm::Left,
         };
-        let mut place = PickPlace::new(Arm::Right, 0);
+        let block = task.carried_block();
+        let mut place = PickPlace::new(Arm::Right, block);
         place.phase = Phase::Lift;
         Self {
             task,
