@@ -3,10 +3,12 @@
 `r3dp-perf peer` loads our shipped checkpoints in candle, times each model on fixed inputs and writes
 those inputs and candle's outputs to one safetensors file (`--io`). This script builds the same
 architectures in PyTorch with the official key names (torchvision's ResNet, diffusion_policy's
-ConditionalUnet1D, our TFPNet in `tfpnet.py`), loads the same checkpoint files by key name with
-`strict=True` (a missing or extra key is an error, so both sides provably hold the same weights),
-checks that its outputs equal candle's, and times them with the same iteration counts. It prints one
-JSON object. Written from the Rust models' semantics; never run in CI (its torch comes from PyPI).
+ConditionalUnet1D, our TFPNet in `tfpnet.py`, and for a geometric policy its whole observation encoder
+— ResNet tokens, MVFF with PRoPE, keypoints — in `mvff.py`), loads the same checkpoint files by key
+name with `strict=True` (a missing or extra key is an error, so both sides provably hold the same
+weights), checks that its outputs equal candle's, and times them with the same iteration counts. It
+prints one JSON object. Written from the Rust models' semantics; never run in CI (its torch comes
+from PyPI).
 """
 
 import argparse
@@ -20,6 +22,7 @@ from safetensors.torch import load_file
 from torch import nn
 from torch.utils.flop_counter import FlopCounterMode
 
+import mvff as mvff_mod
 import tfpnet as tfpnet_mod
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -219,7 +222,7 @@ def main():
     p = argparse.ArgumentParser()
     p.add_argument("--io", required=True, help="inputs and candle's outputs (r3dp-perf peer)")
     p.add_argument("--policy", required=True, help="policy checkpoint (safetensors)")
-    p.add_argument("--policy-json", required=True)
+    p.add_argument("--policy-json", required=True, help="its json (model, views, camera_size, …)")
     p.add_argument("--tfpnet", required=True, help="TFPNet checkpoint (safetensors)")
     p.add_argument("--tfpnet-json", required=True)
     p.add_argument("--threads", type=int, default=1)
@@ -229,7 +232,9 @@ def main():
     torch.set_grad_enabled(False)
     io = load_file(a.io)
     pol = load_file(a.policy)
-    meta = json.load(open(a.policy_json))["model"]
+    with open(a.policy_json) as f:
+        pol_meta = json.load(f)
+    meta = pol_meta["model"]
 
     resnet = ResNet18Gn(meta["resnet_width"])
     resnet.load_state_dict(sub(pol, "obs_encoder.resnet"), strict=True)
@@ -242,6 +247,10 @@ def main():
     unet.load_state_dict(unet_state, strict=True)
     tfp = tfpnet_mod.load(a.tfpnet, a.tfpnet_json)
     ddim = Ddim()
+    # The whole observation encoder, when candle wrote its case (the geometric variants, r3dp and
+    # dp-vggt-mvff) and the policy fuses 3-D tokens (`obs_encoder.mvff.*`); its own ResNet copy.
+    enc = (mvff_mod.from_checkpoint(pol, pol_meta, ResNet18Gn(meta["resnet_width"]))
+           if "obs.out" in io else None)
 
     cases = {
         "ResNet-18-GN": (lambda: resnet(io["resnet.images"]), "resnet.out"),
@@ -249,6 +258,15 @@ def main():
             lambda: ddim.sample(io["ddim.x"], lambda x, t: unet(x, t, io["ddim.cond"])), "ddim.out"),
         "TFPNet": (lambda: tfp(io["tfpnet.prev"], io["tfpnet.images"]), "tfpnet.out"),
     }
+    if enc is not None:
+        # As the Rust side: cameras (K for the `camera_size` image) and PRoPE tables (the ResNet grid
+        # of the policy's images) are built once, outside the timed call.
+        cam_w, cam_h = pol_meta["camera_size"]
+        cams = mvff_mod.Cameras(io["obs.K"], io["obs.T_cw"], cam_w, cam_h)
+        _, _, h, w = io["obs.images"].shape
+        prope = enc.prope_for(h, w)
+        cases["ObsEncoder R3DP (ResNet + MVFF + keypoints)"] = (
+            lambda: enc.encode(io["obs.images"], io["obs.feat3d"], cams, prope), "obs.out")
     out = {"torch": torch.__version__, "threads": a.threads, "iters": a.iters,
            "matmul_gflops": matmul_rate(a.iters), "models": {}}
     for name, (f, key) in cases.items():

@@ -12,6 +12,8 @@ use anyhow::{Context, Result, ensure};
 use candle_core::{DType, Device, Tensor};
 use r3dp_models::conditional_unet1d::{self, ConditionalUnet1d};
 use r3dp_models::ddim::{self, Ddim};
+use r3dp_models::policy::{EncoderConfig, ObsEncoder, Variant};
+use r3dp_models::prope::{Camera, Cameras};
 use r3dp_models::resnet::{Normalization, ResNet18Gn};
 use r3dp_models::tfpnet::{self, Tfpnet};
 use r3dp_telemetry::{Histograms, write_atomic};
@@ -77,6 +79,29 @@ fn uint(v: &serde_json::Value, key: &str, file: &Path) -> Result<usize> {
         .as_u64()
         .map(|x| x as usize)
         .with_context(|| format!("{}: no unsigned `{key}`", file.display()))
+}
+
+/// Two cameras of a `width × height` image, 0.4 m apart and turned 0.3 rad towards each other,
+/// focal length 0.9 × the width: enough geometry that PRoPE's projective half is not the identity.
+fn camera_rig(width: usize, height: usize) -> Vec<Camera> {
+    let (w, h) = (width as f64, height as f64);
+    let cam = |yaw: f64, tx: f64| {
+        let (s, c) = yaw.sin_cos();
+        Camera {
+            k: [
+                [0.9 * w, 0.0, w / 2.0],
+                [0.0, 0.9 * w, h / 2.0],
+                [0.0, 0.0, 1.0],
+            ],
+            t_cw: [
+                [c, 0.0, s, tx],
+                [0.0, 1.0, 0.0, 0.0],
+                [-s, 0.0, c, 1.0],
+                [0.0, 0.0, 0.0, 1.0],
+            ],
+        }
+    };
+    vec![cam(0.15, -0.2), cam(-0.15, 0.2)]
 }
 
 /// candle's GFLOP/s on an n×n×n f32 matmul (the ceiling both sides are measured against).
@@ -148,9 +173,36 @@ pub fn run(a: Args) -> Result<()> {
         |vb| ResNet18Gn::new(Normalization::ImageNet, width, vb.pp("obs_encoder.resnet")),
     )?;
     let (unet, _) =
-        r3dp_models::checkpoint::load(&a.policy, st, &["model."], &[], DType::F32, |vb| {
+        r3dp_models::checkpoint::load(&a.policy, st.clone(), &["model."], &[], DType::F32, |vb| {
             ConditionalUnet1d::new(&ucfg, vb.pp("model"))
         })?;
+    // The whole observation encoder of the variant, when it fuses 3-D tokens (r3dp, dp-vggt-mvff):
+    // ResNet tokens, MVFF with PRoPE, keypoints on the fused tokens.
+    let variant = meta["variant"].as_str().unwrap_or("");
+    let encoder = match Variant::parse(variant) {
+        Ok(v) if v.uses_3d() && v.uses_geometry() => {
+            let cfg = EncoderConfig {
+                variant: v,
+                views: uint(&meta, "views", &pj)?,
+                resnet_width: width,
+                fuse_dim: uint(m, "fuse_dim", &pj)?,
+                fuse_heads: uint(m, "fuse_heads", &pj)?,
+                feature_dim: uint(&meta, "feature_dim", &pj)?,
+                num_taps: uint(&meta, "num_taps", &pj)?,
+                keypoints: uint(m, "keypoints", &pj)?,
+            };
+            let (enc, _) = r3dp_models::checkpoint::load(
+                &a.policy,
+                st.clone(),
+                &["obs_encoder."],
+                &[],
+                DType::F32,
+                |vb| ObsEncoder::new(&cfg, vb.pp("obs_encoder")),
+            )?;
+            Some((enc, cfg))
+        }
+        _ => None,
+    };
     let tj = json(&a.tfpnet)?;
     let taps: Vec<u32> = tj["taps"]
         .as_array()
@@ -218,23 +270,76 @@ pub fn run(a: Args) -> Result<()> {
     )?
     .affine(0.5, 0.0)?;
 
+    // Each model twice, one after the other: with r3dp-nn's kernels (the default) and with candle's
+    // built-in conv2d / GroupNorm / max pool (`Kernels::Candle`, what inference ran before).
+    let both = |f: &dyn Fn() -> Result<Tensor>| -> Result<(Tensor, Side, Side)> {
+        r3dp_nn::set_kernels(r3dp_nn::Kernels::Candle);
+        let before = timed(a.iters, f);
+        r3dp_nn::set_kernels(r3dp_nn::Kernels::R3dp);
+        let (_, before) = before?;
+        let (y, after) = timed(a.iters, f)?;
+        Ok((y, after, before))
+    };
     let mut rows = Vec::new();
-    let (y, s) = timed(a.iters, || Ok(resnet.feature_map(&r_img)?))?;
+    let (y, s, b) = both(&|| -> Result<Tensor> { Ok(resnet.feature_map(&r_img)?) })?;
     io.insert("resnet.images".into(), r_img.clone());
     io.insert("resnet.out".into(), y);
-    rows.push(("ResNet-18-GN", s));
-    let (y, s) = timed(a.iters, || {
+    rows.push(("ResNet-18-GN", s, b));
+    let (y, s, b) = both(&|| -> Result<Tensor> {
         Ok(sched.sample(x.clone(), |x, t| unet.forward(x, &[t], &cond))?)
     })?;
     io.insert("ddim.x".into(), x.clone());
     io.insert("ddim.cond".into(), cond.clone());
     io.insert("ddim.out".into(), y);
-    rows.push(("ConditionalUnet1D × 10 DDIM", s));
-    let (y, s) = timed(a.iters, || Ok(tfp.forward(&prev, &t_img)?))?;
+    rows.push(("ConditionalUnet1D × 10 DDIM", s, b));
+    let (y, s, b) = both(&|| -> Result<Tensor> { Ok(tfp.forward(&prev, &t_img)?) })?;
     io.insert("tfpnet.prev".into(), prev.clone());
     io.insert("tfpnet.images".into(), t_img.clone());
     io.insert("tfpnet.out".into(), y);
-    rows.push(("TFPNet", s));
+    rows.push(("TFPNet", s, b));
+    if let Some((enc, cfg)) = &encoder {
+        ensure!(
+            cfg.views == views
+                && cfg.num_taps == tcfg.taps.len()
+                && cfg.feature_dim == tcfg.feature_dim,
+            "{}: the policy's views / taps / feature width ({} / {} / {}) differ from TFPNet's \
+             ({views} / {} / {})",
+            pj.display(),
+            cfg.views,
+            cfg.num_taps,
+            cfg.feature_dim,
+            tcfg.taps.len(),
+            tcfg.feature_dim
+        );
+        let (rh, rw) = (ch / scale, cw / scale);
+        let prope = enc
+            .prope_for(rh, rw)?
+            .context("a geometric variant has PRoPE tables")?;
+        let rig = camera_rig(cw, ch);
+        let cams = Cameras::new(std::slice::from_ref(&rig), cw, ch, DType::F32, &dev)?;
+        let (y, s, b) = both(&|| -> Result<Tensor> {
+            Ok(enc.encode(&r_img, Some(&prev), Some((&prope, &cams)))?)
+        })?;
+        // In f64, as `Cameras::new` reads them, so the peer builds bit-identical camera matrices.
+        let flat = |f: &dyn Fn(&Camera) -> Vec<f64>, shape: (usize, usize, usize)| {
+            Tensor::from_vec(rig.iter().flat_map(f).collect::<Vec<_>>(), shape, &dev)
+        };
+        io.insert(
+            "obs.K".into(),
+            flat(&|c| c.k.iter().flatten().copied().collect(), (views, 3, 3))?,
+        );
+        io.insert(
+            "obs.T_cw".into(),
+            flat(
+                &|c| c.t_cw.iter().flatten().copied().collect(),
+                (views, 4, 4),
+            )?,
+        );
+        io.insert("obs.images".into(), r_img.clone());
+        io.insert("obs.feat3d".into(), prev.clone());
+        io.insert("obs.out".into(), y);
+        rows.push(("ObsEncoder R3DP (ResNet + MVFF + keypoints)", s, b));
+    }
     let candle_rate = matmul_rate(a.iters)?;
 
     std::fs::create_dir_all(&a.out)?;
@@ -274,9 +379,11 @@ pub fn run(a: Args) -> Result<()> {
          GFLOP/s: FLOPs counted by torch's `FlopCounterMode` over each side's p50; the matmul \
          ceiling is a 512³ f32 matmul on each side (candle {candle_rate:.1}, torch \
          {torch_rate:.1} GFLOP/s). |Δ|: the largest output difference (output's largest |value| \
-         beside it).\n\n\
-         | model | candle p50 / max | PyTorch p50 / max | candle ÷ PyTorch | GFLOP/s candle / PyTorch | max abs Δ (max abs out) |\n\
-         |---|---|---|---|---|---|\n",
+         beside it). \"candle built-ins\": the same models in the same run with candle's own \
+         conv2d, GroupNorm composition and max pool (`Kernels::Candle`, what inference ran before \
+         r3dp-nn's forward kernels served it).\n\n\
+         | model | candle p50 / max | candle built-ins p50 (÷ ours) | PyTorch p50 / max | candle ÷ PyTorch | GFLOP/s candle / PyTorch | max abs Δ (max abs out) |\n\
+         |---|---|---|---|---|---|---|\n",
         v["torch"].as_str().unwrap_or("?"),
         a.threads,
         a.iters,
@@ -286,7 +393,8 @@ pub fn run(a: Args) -> Result<()> {
         a.tfpnet.display(),
     );
     let mut mismatched = Vec::new();
-    for (name, c) in &rows {
+    let mut p50s: HashMap<&str, (f64, f64)> = HashMap::new();
+    for (name, c, before) in &rows {
         let t = &v["models"][name];
         let (diff, top) = (
             t["max_abs_diff"].as_f64().unwrap_or(f64::NAN),
@@ -302,9 +410,11 @@ pub fn run(a: Args) -> Result<()> {
         );
         let flops = t["flops"].as_f64().unwrap_or(f64::NAN);
         md += &format!(
-            "| {name} | {:.2} / {:.2} ms | {:.2} / {:.2} ms | **{:.2}×** | {:.2} / {:.2} | {:.1e} ({:.2}) |\n",
+            "| {name} | {:.2} / {:.2} ms | {:.2} ms ({:.2}×) | {:.2} / {:.2} ms | **{:.2}×** | {:.2} / {:.2} | {:.1e} ({:.2}) |\n",
             c.p50_s * 1e3,
             c.max_s * 1e3,
+            before.p50_s * 1e3,
+            before.p50_s / c.p50_s,
             tp50 * 1e3,
             tmax * 1e3,
             c.p50_s / tp50,
@@ -312,6 +422,25 @@ pub fn run(a: Args) -> Result<()> {
             flops / tp50 / 1e9,
             diff,
             top,
+        );
+        p50s.insert(*name, (c.p50_s, tp50));
+    }
+    // The whole CPU fast path of one inference: TFPNet, the observation encoder, the head.
+    let path = [
+        "TFPNet",
+        "ObsEncoder R3DP (ResNet + MVFF + keypoints)",
+        "ConditionalUnet1D × 10 DDIM",
+    ];
+    if let Some(parts) = path.iter().map(|n| p50s.get(n)).collect::<Option<Vec<_>>>() {
+        let (c, t) = parts
+            .iter()
+            .fold((0.0, 0.0), |(c, t), &&(a, b)| (c + a, t + b));
+        md += &format!(
+            "\nThe whole CPU fast path (TFPNet + observation encoder + U-Net × 10 DDIM, sum of \
+             p50s): candle {:.2} ms, PyTorch {:.2} ms, candle ÷ PyTorch **{:.2}×**.\n",
+            c * 1e3,
+            t * 1e3,
+            c / t
         );
     }
     println!("{md}");

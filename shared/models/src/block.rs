@@ -3,9 +3,10 @@
 //! `layers/`): `norm1`, `attn.{qkv,q_norm,k_norm,proj}`, `ls1.gamma`, `norm2`, `mlp.{fc1,fc2}`,
 //! `ls2.gamma`.
 //!
-//! Pre-norm block: `x ← x + ls1·attn(norm1(x))`, `x ← x + ls2·mlp(norm2(x))`; exact (erf) GELU; optional
-//! per-head q/k LayerNorm and 2-D RoPE (VGGT). All norms and softmaxes go through `r3dp_nn::ops`, so the
-//! blocks train with correct gradients.
+//! Pre-norm block: `x ← x + ls1·attn(norm1(x))`, `x ← x + ls2·mlp(norm2(x))`; erf-form GELU (in f32
+//! inference a vectorised one within 1e-6 of it, `r3dp_nn::ops::gelu_erf`); optional per-head q/k
+//! LayerNorm and 2-D RoPE (VGGT). All norms and softmaxes go through `r3dp_nn::ops`, so the blocks
+//! train with correct gradients.
 
 use candle_core::{D, Module, Result, Tensor};
 use candle_nn::{Init, Linear, VarBuilder};

@@ -117,7 +117,7 @@ impl Config {
 }
 
 fn mish(x: &Tensor) -> candle_core::Result<Tensor> {
-    candle_nn::ops::mish(x)
+    r3dp_nn::ops::mish(x)
 }
 
 /// Conv1d(k, padding k/2) → GroupNorm → Mish; keys `block.0`, `block.1`.

@@ -1,7 +1,7 @@
 //! Convolutions and pooling whose gradients candle 0.11.1 gets wrong, lacks, or computes slowly.
 
-use crate::cpu::{Mat, Real, float_op, gemm};
-use candle_core::{CpuStorage, CustomOp1, CustomOp2, D, Layout, Result, Shape, Tensor};
+use crate::cpu::{Mat, Real, float_op, gemm, gemm_par};
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, D, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 /// The geometry of a 2-D convolution window over a `(c, h, w)` input: kernel `kh × kw`, the same
@@ -161,16 +161,30 @@ struct Conv2dGradInput(Window);
 impl Window {
     fn forward<T: Real>(&self, x: &[T], w: &[T], c_out: usize) -> Vec<T> {
         let (n, k, img) = (self.positions(), self.patch(), self.c * self.h * self.w);
-        let mut y = vec![T::ZERO; x.len() / img * c_out * n];
-        y.par_chunks_mut(c_out * n)
-            .zip(x.par_chunks(img))
-            .for_each_init(
-                || vec![T::ZERO; k * n],
-                |cols, (y, x)| {
-                    self.im2col(x, cols);
-                    gemm((c_out, n, k), y, false, Mat::rows(w, k), Mat::rows(cols, n));
-                },
-            );
+        let b = x.len() / img;
+        let mut y = vec![T::ZERO; b * c_out * n];
+        let threads = rayon::current_num_threads();
+        if b >= threads || b == 0 {
+            y.par_chunks_mut(c_out * n)
+                .zip(x.par_chunks(img))
+                .for_each_init(
+                    || vec![T::ZERO; k * n],
+                    |cols, (y, x)| {
+                        self.im2col(x, cols);
+                        let (a, c) = (Mat::rows(w, k), Mat::rows(cols.as_slice(), n));
+                        gemm((c_out, n, k), y, false, a, c);
+                    },
+                );
+        } else {
+            // Fewer images than threads (inference on a view or two): one image at a time, each
+            // gemm split across the pool, so a batch of one still uses every core.
+            let mut cols = vec![T::ZERO; k * n];
+            for (y, x) in y.chunks_mut(c_out * n).zip(x.chunks(img)) {
+                self.im2col(x, &mut cols);
+                let (a, c) = (Mat::rows(w, k), Mat::rows(cols.as_slice(), n));
+                gemm_par((c_out, n, k), y, false, a, c, threads);
+            }
+        }
         y
     }
 
@@ -320,12 +334,15 @@ impl CustomOp2 for Conv2dGradInput {
 /// 2-D convolution, PyTorch semantics (dilation 1, groups 1): `x` `(b, c_in, h, w)`, `w`
 /// `(c_out, c_in, kh, kw)`, optional `bias` `(c_out)`, the same stride and zero padding on both axes.
 ///
-/// With nothing tracked (inference) it is candle's built-in conv2d. In training it is one op per
-/// direction — per image an im2col into a buffer of its own and one gemm, images in parallel:
-/// candle's conv2d backward goes through a direct transposed convolution that costs several times
-/// the forward, and it fails with a shape mismatch whenever a stride maps two input sizes to one
-/// output size (9×16 and 9×15 both give 5×8 under stride 2), because it infers the input size
-/// from the output. The input gradient here is a col2im that knows it.
+/// With the `R3dp` kernels (the default) it is one op per direction — per image an im2col into a
+/// buffer of its own and one gemm, images in parallel (or, with fewer images than threads, each
+/// gemm split across the pool) — in training and in inference alike: candle's conv2d backward goes
+/// through a direct transposed convolution that costs several times the forward, and it fails with
+/// a shape mismatch whenever a stride maps two input sizes to one output size (9×16 and 9×15 both
+/// give 5×8 under stride 2), because it infers the input size from the output; the input gradient
+/// here is a col2im that knows it. Its forward is also faster than candle's built-in one
+/// (`r3dp-perf peer` times both). The `Candle` kernels, other dtypes and empty inputs take
+/// candle's built-in conv2d.
 pub fn conv2d(
     x: &Tensor,
     w: &Tensor,
@@ -347,16 +364,27 @@ pub fn conv2d(
             w.dims()
         );
     }
-    let y = if tracked && crate::kernels() == crate::Kernels::R3dp {
-        x.contiguous()?
-            .apply_op2(&w.contiguous()?.reshape((c_out, g.patch()))?, Conv2dOp(g))?
+    let ours = crate::kernels() == crate::Kernels::R3dp
+        && matches!(x.dtype(), DType::F32 | DType::F64)
+        && x.dtype() == w.dtype()
+        && x.elem_count() > 0
+        && w.elem_count() > 0
+        && g.positions() > 0;
+    let y = if ours {
+        let (x, w) = (
+            x.contiguous()?,
+            w.contiguous()?.reshape((c_out, g.patch()))?,
+        );
+        if tracked {
+            x.apply_op2(&w, Conv2dOp(g))?
+        } else {
+            x.apply_op2_no_bwd(&w, &Conv2dOp(g))?
+        }
     } else {
         x.conv2d(&w.contiguous()?, padding, stride, 1, 1)?
     };
     match bias {
-        Some(bias) if tracked && crate::kernels() == crate::Kernels::R3dp => {
-            add_channel_bias(&y, bias)
-        }
+        Some(bias) if tracked && ours => add_channel_bias(&y, bias),
         Some(bias) => y.broadcast_add(&bias.reshape((1, c_out, 1, 1))?),
         None => Ok(y),
     }
@@ -532,18 +560,28 @@ impl CustomOp2 for MaxPoolGrad {
 }
 
 /// Max pool with kernel 3, stride 2, padding 1 (the ResNet stem), on `(b, c, h, w)`, PyTorch
-/// semantics (−∞ padding). candle's pooling backward errors for kernel ≠ stride; in training this
-/// is one op with a first-maximum backward (the `Candle` kernel set keeps the maximum over nine
-/// shifted strided views the project trained with before).
+/// semantics (−∞ padding). candle's pooling backward errors for kernel ≠ stride; with the `R3dp`
+/// kernels this is one op with a first-maximum backward, also in inference (one pass instead of two
+/// padded copies and candle's pool). The `Candle` kernel set keeps the maximum over nine shifted
+/// strided views the project trained with before, and candle's pool in inference.
 pub fn max_pool2d_k3s2p1(x: &Tensor) -> Result<Tensor> {
-    if !x.track_op() {
-        // Inference: candle's kernel on a −∞-padded input (its backward is wrong, its forward is not).
-        return pad_const(&pad_const(x, 2, f64::MIN)?, 3, f64::MIN)?.max_pool2d_with_stride(3, 2);
-    }
     let (_, _, h, w) = x.dims4()?;
-    if crate::kernels() == crate::Kernels::R3dp && x.elem_count() > 0 {
+    let ours = crate::kernels() == crate::Kernels::R3dp
+        && x.elem_count() > 0
+        && matches!(x.dtype(), DType::F32 | DType::F64);
+    if ours {
+        // One pass, no padded copies; the same values as candle's kernel on a padded input.
         let g = Window::new((1, h, w), (3, 3), 2, 1)?;
-        return x.contiguous()?.apply_op1(MaxPoolOp(g));
+        let x = x.contiguous()?;
+        return if x.track_op() {
+            x.apply_op1(MaxPoolOp(g))
+        } else {
+            x.apply_op1_no_bwd(&MaxPoolOp(g))
+        };
+    }
+    if !x.track_op() {
+        // candle's kernel on a −∞-padded input (its backward is wrong, its forward is not).
+        return pad_const(&pad_const(x, 2, f64::MIN)?, 3, f64::MIN)?.max_pool2d_with_stride(3, 2);
     }
     let (h_out, w_out) = ((h - 1) / 2 + 1, (w - 1) / 2 + 1);
     let neg = f64::MIN;
@@ -732,18 +770,36 @@ mod tests {
 
     #[test]
     fn conv2d_im2col_matches_builtin_forward() {
+        // Batches of 1 (each gemm split across the pool) and 2, 3 (images in parallel), tracked
+        // (training) and not (inference); the `Candle` set is candle's built-in exactly.
         for (h, w, k, stride, pad) in CONV2D_CASES {
-            let x = t64(1, &[2, 3, h, w]);
-            let wt = t64(2, &[5, 3, k, k]);
-            let b = t64(3, &[5]);
-            let builtin = conv2d(&x, &wt, Some(&b), stride, pad).unwrap();
-            let xv = Var::from_tensor(&x).unwrap();
-            let ours = conv2d(xv.as_tensor(), &wt, Some(&b), stride, pad).unwrap();
-            assert_eq!(builtin.dims(), ours.dims(), "{h}×{w} k{k} s{stride} p{pad}");
-            assert!(
-                max_abs(&builtin, &ours) < 1e-12,
-                "{h}×{w} k{k} s{stride} p{pad}"
-            );
+            for batch in [1, 2, 3] {
+                let case = format!("{h}×{w} k{k} s{stride} p{pad} batch {batch}");
+                let x = t64(1, &[batch, 3, h, w]);
+                let wt = t64(2, &[5, 3, k, k]);
+                let b = t64(3, &[5]);
+                let builtin = x
+                    .conv2d(&wt, pad, stride, 1, 1)
+                    .unwrap()
+                    .broadcast_add(&b.reshape((1, 5, 1, 1)).unwrap())
+                    .unwrap();
+                let xv = Var::from_tensor(&x).unwrap();
+                let trained = conv2d(xv.as_tensor(), &wt, Some(&b), stride, pad).unwrap();
+                let inferred = conv2d(&x, &wt, Some(&b), stride, pad).unwrap();
+                crate::set_kernels(crate::Kernels::Candle);
+                let candle = conv2d(&x, &wt, Some(&b), stride, pad).unwrap();
+                crate::set_kernels(crate::Kernels::R3dp);
+                for ours in [&trained, &inferred] {
+                    assert_eq!(builtin.dims(), ours.dims(), "{case}");
+                    assert!(max_abs(&builtin, ours) < 1e-12, "{case}");
+                }
+                assert_eq!(max_abs(&builtin, &candle), 0.0, "{case}");
+                // f32, as the models run: within f32 rounding of the f64 result.
+                let f = |t: &Tensor| t.to_dtype(DType::F32).unwrap();
+                let y32 = conv2d(&f(&x), &f(&wt), Some(&f(&b)), stride, pad).unwrap();
+                let d = max_abs(&y32.to_dtype(DType::F64).unwrap(), &builtin);
+                assert!(d < 1e-4, "{case}: f32 off by {d}");
+            }
         }
     }
 
@@ -907,6 +963,13 @@ mod tests {
             assert_eq!(ours.dims(), &[2, 3, (h - 1) / 2 + 1, (w - 1) / 2 + 1]);
             assert_eq!(ours.dims(), builtin.dims());
             assert!(max_abs(&ours, &builtin) == 0.0, "{h}×{w}");
+            // Inference takes the same op, and the `Candle` set candle's pool: all equal.
+            let inferred = max_pool2d_k3s2p1(&x).unwrap();
+            crate::set_kernels(crate::Kernels::Candle);
+            let candle = max_pool2d_k3s2p1(&x).unwrap();
+            crate::set_kernels(crate::Kernels::R3dp);
+            assert_eq!(max_abs(&inferred, &builtin), 0.0, "{h}×{w}");
+            assert_eq!(max_abs(&candle, &builtin), 0.0, "{h}×{w}");
             let r = check(|t| max_pool2d_k3s2p1(&t[0]), std::slice::from_ref(&xv), 48).unwrap();
             assert!(r.max_rel_err < 1e-4, "{h}×{w}: {r:?}");
             // Without ties the shifted-view version (the `Candle` set) routes the same gradient.

@@ -54,9 +54,23 @@ impl Real for f64 {
 /// variance, as PyTorch's GroupNorm and LayerNorm).
 pub(crate) fn mean_rstd<T: Real>(v: &[T], eps: f64) -> (f64, f64) {
     let n = v.len() as f64;
-    let mean = v.iter().map(|x| x.f64()).sum::<f64>() / n;
-    let var = v.iter().map(|x| (x.f64() - mean).powi(2)).sum::<f64>() / n;
+    let mean = sum_f64(v, |x| x) / n;
+    let var = sum_f64(v, |x| (x - mean) * (x - mean)) / n;
     (mean, 1.0 / (var + eps).sqrt())
+}
+
+/// `Σ f(vᵢ)` in f64 over eight interleaved partial sums: a single running sum is one dependent add
+/// per element, which the compiler may not reorder or vectorise; eight lanes let it do both.
+fn sum_f64<T: Real>(v: &[T], f: impl Fn(f64) -> f64) -> f64 {
+    let mut lanes = [0.0f64; 8];
+    let chunks = v.chunks_exact(8);
+    let tail: f64 = chunks.remainder().iter().map(|x| f(x.f64())).sum();
+    for c in chunks {
+        for (l, x) in lanes.iter_mut().zip(c) {
+            *l += f(x.f64());
+        }
+    }
+    lanes.iter().sum::<f64>() + tail
 }
 
 /// The contiguous part of a storage that `layout` describes, or an error naming the op.
@@ -128,11 +142,24 @@ impl<'a, T> Mat<'a, T> {
 /// row-major `m × n`. Single-threaded: the ops parallelise over images instead, which keeps every
 /// gemm's working set per core.
 pub(crate) fn gemm<T: Real>(
+    dims: (usize, usize, usize),
+    c: &mut [T],
+    accumulate: bool,
+    a: Mat<T>,
+    b: Mat<T>,
+) {
+    gemm_par(dims, c, accumulate, a, b, 1);
+}
+
+/// [`gemm`] split across `threads` threads of the current rayon pool (1: on the calling thread),
+/// for ops with fewer images than threads.
+pub(crate) fn gemm_par<T: Real>(
     (m, n, k): (usize, usize, usize),
     c: &mut [T],
     accumulate: bool,
     a: Mat<T>,
     b: Mat<T>,
+    threads: usize,
 ) {
     assert!(
         c.len() >= m * n && a.covers(m, k) && b.covers(k, n),
@@ -170,7 +197,11 @@ pub(crate) fn gemm<T: Real>(
             false,
             false,
             false,
-            gemm::Parallelism::None,
+            if threads > 1 {
+                gemm::Parallelism::Rayon(threads)
+            } else {
+                gemm::Parallelism::None
+            },
         );
     }
 }
@@ -202,6 +233,61 @@ mod tests {
                 assert!((c[i * n + j] - want(i, j)).abs() < 1e-12);
                 assert!((c2[i * n + j] - 1.0 - want(i, j)).abs() < 1e-12);
             }
+        }
+    }
+
+    #[test]
+    fn a_gemm_split_across_threads_equals_the_single_threaded_one() {
+        // Large enough for gemm to split it; odd sizes so the blocks do not divide evenly.
+        let (m, n, k) = (67, 301, 129);
+        let a: Vec<f32> = (0..m * k).map(|i| (i as f32 * 0.37).sin()).collect();
+        let b: Vec<f32> = (0..k * n).map(|i| (i as f32 * 0.11).cos()).collect();
+        let (mut one, mut split) = (vec![0.0; m * n], vec![0.0; m * n]);
+        gemm(
+            (m, n, k),
+            &mut one,
+            false,
+            Mat::rows(&a, k),
+            Mat::rows(&b, n),
+        );
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(3)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            gemm_par(
+                (m, n, k),
+                &mut split,
+                false,
+                Mat::rows(&a, k),
+                Mat::rows(&b, n),
+                3,
+            )
+        });
+        let d = one
+            .iter()
+            .zip(&split)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max);
+        assert!(d < 1e-4, "max |Δ| {d}");
+    }
+
+    #[test]
+    fn mean_rstd_matches_a_direct_two_pass_sum_at_every_tail_length() {
+        for len in [1, 7, 8, 9, 16, 23] {
+            let v: Vec<f32> = (0..len)
+                .map(|i| (i as f32 * 0.7).sin() * 3.0 + 1.0)
+                .collect();
+            let n = len as f64;
+            let mean = v.iter().map(|&x| f64::from(x)).sum::<f64>() / n;
+            let var = v
+                .iter()
+                .map(|&x| (f64::from(x) - mean).powi(2))
+                .sum::<f64>()
+                / n;
+            let (m, r) = mean_rstd(&v, 1e-5);
+            assert!((m - mean).abs() < 1e-12, "{len}");
+            assert!((r - 1.0 / (var + 1e-5).sqrt()).abs() < 1e-9 * r, "{len}");
         }
     }
 }

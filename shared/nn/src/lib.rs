@@ -27,15 +27,18 @@ pub use init::{seeded_var_builder, seeded_vars};
 
 use std::cell::Cell;
 
-/// Which kernels the training path runs. Inference always runs candle's fused kernels.
+/// Which kernels conv2d, GroupNorm and the stem's max pool run, in training and in inference, and
+/// GELU in f32 inference (LayerNorm, softmax and RoPE always take candle's fused kernels in
+/// inference).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Kernels {
-    /// This crate's (the default): im2col convolutions and a fused GroupNorm, each with its own
-    /// backward.
+    /// This crate's (the default): im2col convolutions, a fused GroupNorm and a one-pass max pool,
+    /// each with its own backward; their forwards serve inference too (faster than candle's
+    /// built-ins, equal to f32 rounding), beside a vectorisable f32 GELU (within 1e-6 of erf's).
     R3dp,
     /// candle's built-in conv2d and candle-nn's GroupNorm composition under autograd, as the
-    /// project trained before #14 — kept so `r3dp-perf train-step` measures before and after in
-    /// one run, and the tests compare the two.
+    /// project trained and ran before — kept so `r3dp-perf train-step` and `r3dp-perf peer`
+    /// measure before and after in one run, and the tests compare the two.
     Candle,
 }
 

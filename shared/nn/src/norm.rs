@@ -170,8 +170,10 @@ impl CustomOp3 for GroupNormGrad {
 /// GroupNorm over `(b, c, …)`: `groups` groups of `c / groups` channels, per-channel affine `weight`
 /// and `bias` `(c)`, PyTorch semantics (biased variance, `eps` inside the square root).
 ///
-/// With nothing tracked it runs candle-nn's composition, so inference is bit-identical to the
-/// `candle_nn::GroupNorm` it replaces; in training it is the fused op with its analytic backward.
+/// With the `R3dp` kernels (the default) it is the fused op, in training (with its analytic
+/// backward) and in inference alike: one op of two passes per group instead of candle-nn's ten.
+/// The `Candle` kernels, half types and empty inputs run candle-nn's composition, bit-identical to
+/// the `candle_nn::GroupNorm` this replaces.
 pub fn group_norm(
     x: &Tensor,
     groups: usize,
@@ -199,10 +201,13 @@ pub fn group_norm(
     }
     let tracked = x.track_op() || weight.track_op() || bias.track_op();
     let fused_dtype = matches!(x.dtype(), DType::F32 | DType::F64);
-    if !tracked || crate::kernels() == crate::Kernels::Candle || !fused_dtype || x.elem_count() == 0
+    let same_dtype = weight.dtype() == x.dtype() && bias.dtype() == x.dtype();
+    if crate::kernels() == crate::Kernels::Candle
+        || !fused_dtype
+        || !same_dtype
+        || x.elem_count() == 0
     {
-        // candle-nn's composition, step for step (sum / n, not mean; half types in f32), so
-        // inference is unchanged.
+        // candle-nn's composition, step for step (sum / n, not mean; half types in f32).
         let x_dtype = x.dtype();
         let x = match x_dtype {
             DType::F16 | DType::BF16 => x.to_dtype(DType::F32)?,
@@ -224,11 +229,13 @@ pub fn group_norm(
             .broadcast_add(&bias.reshape(shape.as_slice())?);
     }
     let s = dims[2..].iter().product();
-    x.contiguous()?.apply_op3(
-        &weight.contiguous()?,
-        &bias.contiguous()?,
-        GroupNormOp(Dims { c, s, groups, eps }),
-    )
+    let (x, w, b) = (x.contiguous()?, weight.contiguous()?, bias.contiguous()?);
+    let op = GroupNormOp(Dims { c, s, groups, eps });
+    if tracked {
+        x.apply_op3(&w, &b, op)
+    } else {
+        x.apply_op3_no_bwd(&w, &b, &op)
+    }
 }
 
 /// A GroupNorm layer (keys `weight`, `bias`; init 1 and 0), a drop-in for `candle_nn::GroupNorm`.
@@ -308,9 +315,19 @@ mod tests {
             let want = reference(&x, groups, &w, &b);
             let xv = Var::from_tensor(&x).unwrap();
             let fused = group_norm(xv.as_tensor(), groups, &w, &b, 1e-5).unwrap();
+            // Inference takes the fused op too; the `Candle` set is candle-nn's layer exactly.
             let plain = group_norm(&x, groups, &w, &b, 1e-5).unwrap();
+            crate::set_kernels(crate::Kernels::Candle);
+            let composed = group_norm(&x, groups, &w, &b, 1e-5).unwrap();
+            crate::set_kernels(crate::Kernels::R3dp);
             assert!(max_abs(&fused, &want) < 1e-12, "{shape:?}");
-            assert_eq!(max_abs(&plain, &want), 0.0, "{shape:?}");
+            assert!(max_abs(&plain, &want) < 1e-12, "{shape:?}");
+            assert_eq!(max_abs(&composed, &want), 0.0, "{shape:?}");
+            // f32, as the models run: within f32 rounding of the f64 reference.
+            let f = |t: &Tensor| t.to_dtype(candle_core::DType::F32).unwrap();
+            let plain32 = group_norm(&f(&x), groups, &f(&w), &f(&b), 1e-5).unwrap();
+            let d = max_abs(&plain32.to_dtype(candle_core::DType::F64).unwrap(), &want);
+            assert!(d < 1e-5, "{shape:?}: f32 off by {d}");
         }
     }
 

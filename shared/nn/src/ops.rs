@@ -301,14 +301,134 @@ impl CustomOp2 for GeluGrad {
     }
 }
 
-/// GELU, erf form (PyTorch's default `nn.GELU()`). Inference is candle's `gelu_erf`; in training
-/// one op with an exact analytic backward (candle's runs ten elementwise passes with rounded
-/// constants).
+/// GELU, erf form (PyTorch's default `nn.GELU()`). In training one op with an exact analytic
+/// backward (candle's runs ten elementwise passes with rounded constants). In f32 inference with
+/// the `R3dp` kernels, [`gelu_f32`]: candle's kernel calls a scalar `erf` per element, which made
+/// GELU a third of TFPNet's forward; otherwise candle's `gelu_erf`.
 pub fn gelu_erf(x: &Tensor) -> Result<Tensor> {
     if fused(&[Some(x)]) {
         x.contiguous()?.apply_op1(GeluOp)
+    } else if !x.track_op()
+        && crate::kernels() == crate::Kernels::R3dp
+        && x.dtype() == candle_core::DType::F32
+        && x.elem_count() > 0
+    {
+        x.contiguous()?.apply_op1_no_bwd(&GeluF32Op)
     } else {
         x.gelu_erf()
+    }
+}
+
+/// `eˣ` in f32 without a call or a branch, so that loops over it vectorise: Cody–Waite reduction
+/// `x = k·ln 2 + r`, `|r| ≤ ln 2 / 2`, Cephes' `expf` polynomial for `eʳ`, and `2ᵏ` built in the
+/// exponent bits. Relative error about 1e-7 over the clamped range `[−87, 88]`.
+#[inline(always)]
+fn exp_f32(x: f32) -> f32 {
+    let x = x.clamp(-87.0, 88.0);
+    // Adding 1.5·2²³ rounds to an integer (round-to-nearest) in the low mantissa bits.
+    const ROUND: f32 = 12_582_912.0;
+    let k = (x * std::f32::consts::LOG2_E + ROUND) - ROUND;
+    // ln 2 split in two, so `k · ln 2` is exact enough in f32.
+    let r = x - k * 0.693_359_4 - k * -2.121_944_4e-4;
+    let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r
+        + 1.666_666_5e-1)
+        * r
+        + 0.5;
+    let e = p * r * r + r + 1.0;
+    // k ∈ [−126, 127] after the clamp: a normal power of two.
+    e * f32::from_bits(((k as i32 + 127) as u32) << 23)
+}
+
+/// GELU of one f32, vectorisable: `½·x·(1 + erf(x/√2))` with `1 ± erf` from Abramowitz & Stegun
+/// 7.1.26 (`erfc(z) ≈ t·P(t)·e^(−z²)`, `t = 1/(1 + p·z)`, absolute error ≤ 1.5e-7 — the
+/// approximation PyTorch's vectorised CPU `erf` uses too). Within 1e-6·max(1, |x|) of the exact
+/// GELU; NaN stays NaN, ±∞ give +∞ and −0.
+#[inline(always)]
+fn gelu_f32(x: f32) -> f32 {
+    let z = x.abs() * std::f32::consts::FRAC_1_SQRT_2;
+    let t = 1.0 / (1.0 + 0.327_591_1 * z);
+    let poly = t
+        * (0.254_829_6
+            + t * (-0.284_496_74 + t * (1.421_413_8 + t * (-1.453_152 + t * 1.061_405_4))));
+    let erfc = poly * exp_f32(-(z * z));
+    let one_plus_erf = if x >= 0.0 { 2.0 - erfc } else { erfc };
+    // `max` keeps −∞ · 0 from becoming NaN; the NaN test keeps NaN from becoming a number.
+    let y = 0.5 * x.max(f32::MIN) * one_plus_erf;
+    if x.is_nan() { x } else { y }
+}
+
+/// Mish, `x · tanh(softplus(x))` (diffusion_policy's U-Net activation). In f32 inference with the
+/// `R3dp` kernels one vectorisable pass ([`mish_f32`]) instead of candle-nn's five (`exp`, `+1`,
+/// `log`, `tanh`, `·`); otherwise candle-nn's composition, which also carries the gradient.
+pub fn mish(x: &Tensor) -> Result<Tensor> {
+    if !x.track_op()
+        && crate::kernels() == crate::Kernels::R3dp
+        && x.dtype() == candle_core::DType::F32
+        && x.elem_count() > 0
+    {
+        x.contiguous()?.apply_op1_no_bwd(&MishF32Op)
+    } else {
+        candle_nn::ops::mish(x)
+    }
+}
+
+/// Mish of one f32 without a call or a branch: with `n = eˣ`, `tanh(ln(1 + n)) = a / (a + 2)`,
+/// `a = n·(n + 2)`. Above 20 the factor is 1 in f32; below −87 the product underflows to −0.
+/// Within 1e-6·max(1, |x|) of the exact Mish; NaN stays NaN.
+#[inline(always)]
+fn mish_f32(x: f32) -> f32 {
+    let n = exp_f32(x.min(20.0));
+    let a = n * (n + 2.0);
+    let y = x * a / (a + 2.0);
+    let y = if x > 20.0 { x } else { y };
+    if x < -87.0 { -0.0 } else { y }
+}
+
+/// Inference Mish in f32 ([`mish_f32`] over the slice, in chunks across the pool).
+struct MishF32Op;
+
+impl CustomOp1 for MishF32Op {
+    fn name(&self) -> &'static str {
+        "r3dp-mish-f32"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let CpuStorage::F32(x) = storage else {
+            candle_core::bail!(
+                "{}: f32 only, got {:?}",
+                self.name(),
+                candle_core::backend::BackendStorage::dtype(storage)
+            );
+        };
+        let x = crate::cpu::slice(x, layout, self.name())?;
+        Ok((
+            CpuStorage::F32(map_par(x, mish_f32)),
+            layout.shape().clone(),
+        ))
+    }
+}
+
+/// Inference GELU in f32 ([`gelu_f32`] over the slice, in chunks across the pool).
+struct GeluF32Op;
+
+impl CustomOp1 for GeluF32Op {
+    fn name(&self) -> &'static str {
+        "r3dp-gelu-f32"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let CpuStorage::F32(x) = storage else {
+            candle_core::bail!(
+                "{}: f32 only, got {:?}",
+                self.name(),
+                candle_core::backend::BackendStorage::dtype(storage)
+            );
+        };
+        let x = crate::cpu::slice(x, layout, self.name())?;
+        Ok((
+            CpuStorage::F32(map_par(x, gelu_f32)),
+            layout.shape().clone(),
+        ))
     }
 }
 
@@ -616,6 +736,95 @@ mod tests {
         let w = var(12, &[9]);
         let r = check(|t| layer_norm(&t[0], &t[1], None, 1e-5), &[x, w], 36).unwrap();
         assert!(r.max_rel_err < 1e-4, "{r:?}");
+    }
+
+    #[test]
+    fn f32_inference_gelu_is_within_1e6_of_the_exact_one_and_keeps_special_values() {
+        // Dense over the range where erf bends, sparse far out, and both signs.
+        let mut xs: Vec<f32> = (-12_000..=12_000).map(|i| i as f32 * 1e-3).collect();
+        xs.extend([
+            -1e30,
+            -87.5,
+            -30.0,
+            30.0,
+            1e30,
+            f32::MIN_POSITIVE,
+            -f32::MIN_POSITIVE,
+        ]);
+        let exact = |x: f32| {
+            let x = f64::from(x);
+            0.5 * x * (1.0 + candle_core::cpu::erf::erf_f64(x * std::f64::consts::FRAC_1_SQRT_2))
+        };
+        let mut worst = 0.0f64;
+        for &x in &xs {
+            let d = (f64::from(gelu_f32(x)) - exact(x)).abs() / f64::from(x.abs()).max(1.0);
+            worst = worst.max(d);
+        }
+        assert!(worst < 1e-6, "worst |Δ| / max(1, |x|) = {worst:e}");
+        assert!(gelu_f32(f32::NAN).is_nan());
+        assert_eq!(gelu_f32(f32::INFINITY), f32::INFINITY);
+        let neg = gelu_f32(f32::NEG_INFINITY);
+        assert!(neg == 0.0, "{neg}");
+        assert_eq!(gelu_f32(0.0), 0.0);
+        // Through the tensor API: inference takes it, the `Candle` set candle's kernel; each is
+        // within the bound of the exact GELU, so of each other within twice it.
+        let t = Tensor::from_vec(xs.clone(), xs.len(), &Device::Cpu).unwrap();
+        let ours = gelu_erf(&t).unwrap();
+        crate::set_kernels(crate::Kernels::Candle);
+        let candle = gelu_erf(&t).unwrap();
+        crate::set_kernels(crate::Kernels::R3dp);
+        let (a, b) = (
+            ours.to_vec1::<f32>().unwrap(),
+            candle.to_vec1::<f32>().unwrap(),
+        );
+        for ((&x, &u), &v) in xs.iter().zip(&a).zip(&b) {
+            assert!(
+                (u - v).abs() <= 2e-6 * x.abs().max(1.0),
+                "x {x}: ours {u}, candle {v}"
+            );
+        }
+    }
+
+    #[test]
+    fn f32_inference_mish_is_within_1e6_of_the_exact_one_and_keeps_special_values() {
+        let mut xs: Vec<f32> = (-12_000..=12_000).map(|i| i as f32 * 1e-3).collect();
+        xs.extend([-1e30, -90.0, -87.0, -50.0, 19.9, 20.1, 50.0, 90.0, 1e30]);
+        let exact = |x: f32| {
+            let x = f64::from(x);
+            x * x.exp().ln_1p().tanh()
+        };
+        let mut worst = 0.0f64;
+        for &x in &xs {
+            let d = (f64::from(mish_f32(x)) - exact(x)).abs() / f64::from(x.abs()).max(1.0);
+            worst = worst.max(d);
+        }
+        assert!(worst < 1e-6, "worst |Δ| / max(1, |x|) = {worst:e}");
+        assert!(mish_f32(f32::NAN).is_nan());
+        assert_eq!(mish_f32(f32::INFINITY), f32::INFINITY);
+        assert!(mish_f32(f32::NEG_INFINITY) == 0.0);
+        // Tensor API: ours in inference, candle-nn's composition under the `Candle` set and with a
+        // tracked input (whose gradient it carries).
+        let t = Tensor::from_vec(xs.clone(), xs.len(), &Device::Cpu).unwrap();
+        let ours = mish(&t).unwrap().to_vec1::<f32>().unwrap();
+        crate::set_kernels(crate::Kernels::Candle);
+        let candle = mish(&t).unwrap().to_vec1::<f32>().unwrap();
+        crate::set_kernels(crate::Kernels::R3dp);
+        for ((&x, &u), &v) in xs.iter().zip(&ours).zip(&candle) {
+            if x.abs() < 80.0 {
+                assert!(
+                    (u - v).abs() <= 2e-6 * x.abs().max(1.0),
+                    "x {x}: ours {u}, candle {v}"
+                );
+            }
+        }
+        let v = Var::from_tensor(&t.narrow(0, 11_000, 2_001).unwrap()).unwrap();
+        let g = mish(v.as_tensor())
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        assert!(g.get(&v).is_some(), "the tracked path has a gradient");
     }
 
     #[test]
