@@ -103,7 +103,7 @@ class ExternalSourceTest(unittest.TestCase):
             with open(os.path.join(out, "camera", "camera.log")) as f:
                 camera_log = f.read()
             self.assertIn(f"external source: received {FRAMES} frames", camera_log)
-            self.assertIn(f"{FRAMES} chunks", camera_log)
+            self.assertIn(f"{FRAMES} chunks, 0 frames without a chunk", camera_log)
             self.assertIn("external source: no frames for", camera_log)
             m = re.search(r"(\d+) silences", camera_log)
             self.assertTrue(m and int(m.group(1)) >= 1, camera_log[-2000:])

@@ -28,6 +28,14 @@ pub struct Watch {
     pub id_jumps: u64,
     /// Action chunks received.
     pub chunks: u64,
+    /// Received frames a chunk answered, by the camera's rule: each frame once, in the order the
+    /// chunks come (a chunk older than the newest answered counts as none, one for a frame this
+    /// watcher never received counts as none), so `frames − answered` frames never got a chunk.
+    pub answered: u64,
+    /// The newest frame id a chunk answered.
+    pub newest_answered: Option<u64>,
+    /// The first frame id of the current publisher generation (ids that went backwards start one).
+    pub generation_first: u64,
     /// Steps executed in time.
     pub executed: u64,
     /// Steps already due when their chunk arrived (skipped).
@@ -46,15 +54,49 @@ impl Watch {
             .map_or("none".to_owned(), |(a, b)| format!("{a}..={b}"));
         format!(
             "external source: received {} frames (ids {ids}, {} id jumps, {dropped} dropped); {} \
-             chunks, {} steps executed, {} stale steps skipped; {} silences, longest gap {:.2} s",
+             chunks, {} frames without a chunk, {} steps executed, {} stale steps skipped; {} \
+             silences, longest gap {:.2} s",
             self.frames,
             self.id_jumps,
             self.chunks,
+            self.frames.saturating_sub(self.answered),
             self.executed,
             self.stale,
             self.silences,
             self.longest_gap_s
         )
+    }
+}
+
+impl Watch {
+    /// Counts a received frame `id`.
+    fn receive(&mut self, id: u64) {
+        if let Some((_, prev)) = self.ids
+            && prev.checked_add(1) != Some(id)
+        {
+            self.id_jumps += 1;
+            if id <= prev {
+                // A new publisher numbering from scratch: its frames are answered afresh.
+                self.generation_first = id;
+                self.newest_answered = None;
+            }
+        }
+        if self.ids.is_none() {
+            self.generation_first = id;
+        }
+        self.ids = Some((self.ids.map_or(id, |(a, _)| a), id));
+        self.frames += 1;
+    }
+
+    /// Counts a chunk for observation `obs` (see [`Watch::answered`]).
+    fn answer(&mut self, obs: u64) {
+        let received = self
+            .ids
+            .is_some_and(|(_, last)| (self.generation_first..=last).contains(&obs));
+        if received && self.newest_answered.is_none_or(|n| obs > n) {
+            self.answered += 1;
+            self.newest_answered = Some(obs);
+        }
     }
 }
 
@@ -120,13 +162,7 @@ pub fn run(a: &CameraArgs, s: Service) -> Result<()> {
                 silent = false;
             }
             last_frame = Instant::now();
-            if let Some((_, prev)) = w.ids
-                && prev.checked_add(1) != Some(h.frame_id)
-            {
-                w.id_jumps += 1;
-            }
-            w.ids = Some((w.ids.map_or(h.frame_id, |(a, _)| a), h.frame_id));
-            w.frames += 1;
+            w.receive(h.frame_id);
             lat.produced += 1;
         }
         while let Some(c) = next_valid(&mut actions, &mut lat)? {
@@ -138,6 +174,7 @@ pub fn run(a: &CameraArgs, s: Service) -> Result<()> {
             w.stale += late;
             w.executed += u64::from(span) - late;
             w.chunks += 1;
+            w.answer(h.obs_frame_id);
         }
         if w.frames == 0 {
             if !told_waiting && started.elapsed() >= timeout {
@@ -170,4 +207,39 @@ pub fn run(a: &CameraArgs, s: Service) -> Result<()> {
     lat.finish()?;
     println!("{}", w.line(frames.stats().dropped));
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn frames_without_a_chunk_follow_the_cameras_rule_across_a_publisher_restart() {
+        let mut w = Watch::default();
+        for id in 0..10 {
+            w.receive(id);
+        }
+        // 2 is older than the newest answered (3), 12 was never received: neither counts.
+        for obs in [0, 3, 2, 7, 12] {
+            w.answer(obs);
+        }
+        assert_eq!((w.chunks, w.answered), (0, 3));
+        assert!(
+            w.line(0).contains("7 frames without a chunk"),
+            "{}",
+            w.line(0)
+        );
+        // A new publisher numbers from 0 again: one id jump, and its frame 1 is answered.
+        for id in 0..5 {
+            w.receive(id);
+        }
+        w.answer(1);
+        assert_eq!((w.frames, w.id_jumps, w.answered), (15, 1, 4));
+        assert!(
+            w.line(0).contains("11 frames without a chunk"),
+            "{}",
+            w.line(0)
+        );
+        assert!(w.line(0).contains("ids 0..=4, 1 id jumps"), "{}", w.line(0));
+    }
 }
