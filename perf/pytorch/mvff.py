@@ -28,6 +28,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+import tfpnet as tfpnet_mod
+
 FREQ_BASE = 100.0  # `prope.rs` `FREQ_BASE`: RoPE frequency base
 
 
@@ -196,29 +198,10 @@ class Prope:
 # --- MVFF (`mvff.rs`, `block.rs`) -------------------------------------------------------------
 
 
-class CrossAttention(nn.Module):
-    """`block.rs` `CrossAttention`: queries from `x`, keys and values from `context`, per head
-    (keys `q`, `k`, `v`, `proj`); attention as `r3dp_nn::ops::attention`."""
-
-    def __init__(self, dim: int, ctx_dim: int, num_heads: int):
-        super().__init__()
-        if num_heads == 0 or dim % num_heads:
-            raise ValueError(f"cross-attention: dim {dim} is not divisible by {num_heads} heads")
-        self.num_heads = num_heads
-        self.q = nn.Linear(dim, dim)
-        self.k = nn.Linear(ctx_dim, dim)
-        self.v = nn.Linear(ctx_dim, dim)
-        self.proj = nn.Linear(dim, dim)
-
-    def forward(self, x, context):
-        b, n, c = x.shape
-        h = self.num_heads
-
-        def heads(t):
-            return t.reshape(b, t.shape[1], h, c // h).transpose(1, 2)
-
-        o = attention(heads(self.q(x)), heads(self.k(context)), heads(self.v(context)))
-        return self.proj(o.transpose(1, 2).reshape(b, n, c))
+def CrossAttention(dim: int, ctx_dim: int, num_heads: int):
+    """`block.rs` `CrossAttention` (keys `q`, `k`, `v`, `proj`): TFPNet's mirror with attention as
+    `r3dp_nn::ops::attention` rounds it."""
+    return tfpnet_mod.CrossAttention(dim, ctx_dim, num_heads, attend=attention)
 
 
 class Mlp(nn.Module):

@@ -271,10 +271,12 @@ class DinoV2(nn.Module):
 
 
 class CrossAttention(nn.Module):
-    """Queries from `x`, keys and values from `context` (keys `q`, `k`, `v`, `proj`)."""
+    """Queries from `x`, keys and values from `context` (keys `q`, `k`, `v`, `proj`); `attend(q, k, v)`
+    per head is torch's fused attention unless a mirror needs another rounding (`mvff.py`)."""
 
-    def __init__(self, dim: int, ctx_dim: int, num_heads: int):
+    def __init__(self, dim: int, ctx_dim: int, num_heads: int, attend=F.scaled_dot_product_attention):
         super().__init__()
+        self.attend = attend
         if num_heads == 0 or dim % num_heads:
             raise ValueError(f"cross-attention: dim {dim} is not divisible by {num_heads} heads")
         self.num_heads = num_heads
@@ -290,8 +292,7 @@ class CrossAttention(nn.Module):
         def heads(t):
             return t.reshape(b, t.shape[1], h, c // h).transpose(1, 2)
 
-        o = F.scaled_dot_product_attention(heads(self.q(x)), heads(self.k(context)),
-                                           heads(self.v(context)))
+        o = self.attend(heads(self.q(x)), heads(self.k(context)), heads(self.v(context)))
         return self.proj(o.transpose(1, 2).reshape(b, n, c))
 
 

@@ -313,7 +313,8 @@ pub fn gelu_erf(x: &Tensor) -> Result<Tensor> {
         && x.dtype() == candle_core::DType::F32
         && x.elem_count() > 0
     {
-        x.contiguous()?.apply_op1_no_bwd(&GeluF32Op)
+        x.contiguous()?
+            .apply_op1_no_bwd(&F32Map("r3dp-gelu-f32", gelu_f32))
     } else {
         x.gelu_erf()
     }
@@ -366,7 +367,8 @@ pub fn mish(x: &Tensor) -> Result<Tensor> {
         && x.dtype() == candle_core::DType::F32
         && x.elem_count() > 0
     {
-        x.contiguous()?.apply_op1_no_bwd(&MishF32Op)
+        x.contiguous()?
+            .apply_op1_no_bwd(&F32Map("r3dp-mish-f32", mish_f32))
     } else {
         candle_nn::ops::mish(x)
     }
@@ -384,51 +386,25 @@ fn mish_f32(x: f32) -> f32 {
     if x < -87.0 { -0.0 } else { y }
 }
 
-/// Inference Mish in f32 ([`mish_f32`] over the slice, in chunks across the pool).
-struct MishF32Op;
+/// An f32 map for inference ([`gelu_f32`], [`mish_f32`]) over the slice, in chunks across the pool;
+/// generic over the function so that it inlines and the loop vectorises.
+struct F32Map<F>(&'static str, F);
 
-impl CustomOp1 for MishF32Op {
+impl<F: Fn(f32) -> f32 + Send + Sync> CustomOp1 for F32Map<F> {
     fn name(&self) -> &'static str {
-        "r3dp-mish-f32"
+        self.0
     }
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
         let CpuStorage::F32(x) = storage else {
             candle_core::bail!(
                 "{}: f32 only, got {:?}",
-                self.name(),
+                self.0,
                 candle_core::backend::BackendStorage::dtype(storage)
             );
         };
-        let x = crate::cpu::slice(x, layout, self.name())?;
-        Ok((
-            CpuStorage::F32(map_par(x, mish_f32)),
-            layout.shape().clone(),
-        ))
-    }
-}
-
-/// Inference GELU in f32 ([`gelu_f32`] over the slice, in chunks across the pool).
-struct GeluF32Op;
-
-impl CustomOp1 for GeluF32Op {
-    fn name(&self) -> &'static str {
-        "r3dp-gelu-f32"
-    }
-
-    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let CpuStorage::F32(x) = storage else {
-            candle_core::bail!(
-                "{}: f32 only, got {:?}",
-                self.name(),
-                candle_core::backend::BackendStorage::dtype(storage)
-            );
-        };
-        let x = crate::cpu::slice(x, layout, self.name())?;
-        Ok((
-            CpuStorage::F32(map_par(x, gelu_f32)),
-            layout.shape().clone(),
-        ))
+        let x = crate::cpu::slice(x, layout, self.0)?;
+        Ok((CpuStorage::F32(map_par(x, &self.1)), layout.shape().clone()))
     }
 }
 
