@@ -25,7 +25,6 @@ grad disabled) to compare with candle's inference.
 import math
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 import tfpnet as tfpnet_mod
@@ -204,16 +203,7 @@ def CrossAttention(dim: int, ctx_dim: int, num_heads: int):
     return tfpnet_mod.CrossAttention(dim, ctx_dim, num_heads, attend=attention)
 
 
-class Mlp(nn.Module):
-    """`block.rs` `Mlp`: `fc1 → GELU (erf) → fc2`."""
-
-    def __init__(self, dim: int, hidden: int):
-        super().__init__()
-        self.fc1 = nn.Linear(dim, hidden)
-        self.fc2 = nn.Linear(hidden, dim)
-
-    def forward(self, x):
-        return self.fc2(F.gelu(self.fc1(x)))
+Mlp = tfpnet_mod.Mlp  # `block.rs` `Mlp`: `fc1 → GELU (erf) → fc2`
 
 
 class MvAttention(nn.Module):
