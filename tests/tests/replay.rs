@@ -30,8 +30,11 @@ fn goldens() -> Vec<PathBuf> {
     v
 }
 
+/// `r3dp replay SESSION --check …`, from a working directory unrelated to the session's (relative
+/// paths in its embedded config resolve against the session's folder).
 fn replay(session: &Path, extra: &[&str]) -> Output {
     Command::new(r3dp())
+        .current_dir(std::env::temp_dir())
         .arg("replay")
         .arg(session)
         .arg("--check")
@@ -77,6 +80,30 @@ fn golden_sessions_replay_within_float_noise_on_any_cpu() {
             text(&o)
         );
     }
+}
+
+#[test]
+fn the_trained_golden_finds_its_bundle_beside_it_and_a_wrong_config_dir_names_the_bundle() {
+    let g = golden_dir().join("trained-pick-place.mcap");
+    assert!(g.is_file(), "the trained golden {} is missing", g.display());
+    // It guards the shipped weights: the embedded config names the bundle, relative to the folder.
+    let config = r3dp_supervisor::session::Session::read(&g).unwrap().config;
+    assert!(
+        config.contains("bundle = \"../../../checkpoints/policy-r3dp-pick-place.safetensors\""),
+        "{config}"
+    );
+    // The replay itself runs in golden_sessions_replay_within_float_noise_on_any_cpu; resolved
+    // against another folder the bundle is not there, and the error says which key and file.
+    let elsewhere = tempfile::tempdir().unwrap();
+    let o = replay(&g, &["--config-dir", elsewhere.path().to_str().unwrap()]);
+    assert!(!o.status.success(), "{}", text(&o));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("pipeline.models.bundle")
+            && err.contains("policy-r3dp-pick-place.safetensors does not exist"),
+        "{}",
+        text(&o)
+    );
 }
 
 #[test]

@@ -161,6 +161,10 @@ pub struct EvalPolicyArgs {
     /// the config's).
     #[arg(long)]
     tau: Option<u64>,
+    /// Steps of each 8-step chunk executed before the next observation (default: all 8, as the
+    /// policies are trained); fewer re-observe sooner. In process only.
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..=8), conflicts_with = "live")]
+    action_steps: Option<u64>,
     /// Write eval_info.json, the table (eval.md) and the GIF here (with --live: the run's output
     /// folder, overriding the config's `out`).
     #[arg(long)]
@@ -214,6 +218,7 @@ pub fn eval_policy(a: EvalPolicyArgs) -> Result<i32> {
         episodes: a.episodes,
         seed_start,
         tau: a.tau,
+        action_steps: a.action_steps.map(|n| n as usize),
         gif: a
             .out
             .as_ref()
@@ -240,7 +245,9 @@ pub fn eval_policy(a: EvalPolicyArgs) -> Result<i32> {
         task,
         a.episodes,
         seed_start,
-        a.tau.map_or(String::new(), |t| format!(" --tau {t}")),
+        a.tau.map_or(String::new(), |t| format!(" --tau {t}"))
+            + &a.action_steps
+                .map_or(String::new(), |n| format!(" --action-steps {n}")),
         closed_loop::markdown(&info)
     );
     print!("{md}");

@@ -301,6 +301,10 @@ pub struct ReplayArgs {
     /// Working folder for the replay's run and session (default: a temporary folder).
     #[arg(long)]
     work: Option<PathBuf>,
+    /// Resolve the embedded config's relative paths (model bundle, teacher, TFPNet) against this
+    /// folder, as `r3dp up` resolved them against the config's (default: the session's folder).
+    #[arg(long)]
+    config_dir: Option<PathBuf>,
 }
 
 use r3dp_supervisor::session::Tolerance;
@@ -340,6 +344,7 @@ pub fn replay(a: ReplayArgs) -> Result<i32> {
     let overrides = r3dp_supervisor::replay::Overrides {
         tau: a.tau,
         seed: a.seed,
+        config_dir: a.config_dir.clone(),
     };
     let tolerance = a.tolerance.iter().cloned().collect();
     let r = r3dp_supervisor::replay::check(&a.session, &work, &overrides, &tolerance)?;

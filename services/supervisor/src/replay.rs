@@ -14,8 +14,10 @@ use std::sync::atomic::Ordering;
 pub enum Error {
     #[error(transparent)]
     Session(#[from] session::Error),
+    /// Not `#[from]`: the message already carries the config error, and as a source too it would
+    /// print twice in an `anyhow` chain.
     #[error("the session's embedded config: {0}")]
-    Config(#[from] config::ConfigError),
+    Config(config::ConfigError),
     #[error(transparent)]
     Run(#[from] crate::Error),
     #[error(
@@ -28,11 +30,22 @@ pub enum Error {
     Schema(#[from] r3dp_schemas::SchemaError),
 }
 
+impl From<config::ConfigError> for Error {
+    fn from(e: config::ConfigError) -> Self {
+        Self::Config(e)
+    }
+}
+
 /// Changes to the recorded pipeline (to show that a check catches them).
 #[derive(Debug, Clone, Default)]
 pub struct Overrides {
     pub tau: Option<u64>,
     pub seed: Option<u64>,
+    /// The folder that relative paths in the embedded config (the model bundle, teacher, TFPNet)
+    /// resolve against, as the recording resolved them against its config's folder; `None`: the
+    /// session's own folder, so a session kept beside its config (the goldens) replays from any
+    /// working directory.
+    pub config_dir: Option<PathBuf>,
 }
 
 /// A finished replay: its own session file and the comparison.
@@ -46,11 +59,17 @@ pub struct Replayed {
 /// pipeline takes frames, in a fresh namespace, writing under `out` — every change an override, so
 /// every check runs again (the replay geometry against the session's frames included).
 pub fn replay_config(s: &Session, out: &Path, o: &Overrides) -> Result<Config, Error> {
-    let cwd = std::env::current_dir().unwrap_or_else(|_| PathBuf::from("."));
+    let base = match &o.config_dir {
+        Some(d) => d.clone(),
+        None => std::path::absolute(&s.path)
+            .unwrap_or_else(|_| s.path.clone())
+            .parent()
+            .map_or_else(|| PathBuf::from("."), Path::to_owned),
+    };
     let mut c = config::parse(
         &format!("{} (embedded config)", s.path.display()),
         &s.config,
-        &Resolver::standard(&cwd),
+        &Resolver::standard(&base),
     )?;
     if !c.pipeline.mode.is_deterministic() {
         return Err(Error::NotDeterministic {

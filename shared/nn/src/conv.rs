@@ -163,26 +163,23 @@ impl Window {
         let (n, k, img) = (self.positions(), self.patch(), self.c * self.h * self.w);
         let b = x.len() / img;
         let mut y = vec![T::ZERO; b * c_out * n];
+        // One image: im2col into `cols`, then one gemm split across `split` threads.
+        let image = |y: &mut [T], x: &[T], cols: &mut Vec<T>, split: usize| {
+            self.im2col(x, cols);
+            let (a, c) = (Mat::rows(w, k), Mat::rows(cols.as_slice(), n));
+            gemm_par((c_out, n, k), y, false, a, c, split);
+        };
         let threads = rayon::current_num_threads();
         if b >= threads || b == 0 {
             y.par_chunks_mut(c_out * n)
                 .zip(x.par_chunks(img))
-                .for_each_init(
-                    || vec![T::ZERO; k * n],
-                    |cols, (y, x)| {
-                        self.im2col(x, cols);
-                        let (a, c) = (Mat::rows(w, k), Mat::rows(cols.as_slice(), n));
-                        gemm((c_out, n, k), y, false, a, c);
-                    },
-                );
+                .for_each_init(|| vec![T::ZERO; k * n], |cols, (y, x)| image(y, x, cols, 1));
         } else {
             // Fewer images than threads (inference on a view or two): one image at a time, each
             // gemm split across the pool, so a batch of one still uses every core.
             let mut cols = vec![T::ZERO; k * n];
             for (y, x) in y.chunks_mut(c_out * n).zip(x.chunks(img)) {
-                self.im2col(x, &mut cols);
-                let (a, c) = (Mat::rows(w, k), Mat::rows(cols.as_slice(), n));
-                gemm_par((c_out, n, k), y, false, a, c, threads);
+                image(y, x, &mut cols, threads);
             }
         }
         y

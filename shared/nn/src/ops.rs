@@ -714,11 +714,24 @@ mod tests {
         assert!(r.max_rel_err < 1e-4, "{r:?}");
     }
 
+    /// Dense over −12 … 12 (where the f32 activations bend) in steps of 1e-3, then `far`.
+    fn activation_grid(far: &[f32]) -> Vec<f32> {
+        let mut xs: Vec<f32> = (-12_000..=12_000).map(|i| i as f32 * 1e-3).collect();
+        xs.extend_from_slice(far);
+        xs
+    }
+
+    /// The worst `|f(x) − exact(x)| / max(1, |x|)` over `xs`, `exact` in f64.
+    fn worst_error(xs: &[f32], f: impl Fn(f32) -> f32, exact: impl Fn(f64) -> f64) -> f64 {
+        xs.iter()
+            .map(|&x| (f64::from(f(x)) - exact(f64::from(x))).abs() / f64::from(x.abs()).max(1.0))
+            .fold(0.0, f64::max)
+    }
+
     #[test]
     fn f32_inference_gelu_is_within_1e6_of_the_exact_one_and_keeps_special_values() {
-        // Dense over the range where erf bends, sparse far out, and both signs.
-        let mut xs: Vec<f32> = (-12_000..=12_000).map(|i| i as f32 * 1e-3).collect();
-        xs.extend([
+        // Sparse far out, both signs, and the smallest normals.
+        let xs = activation_grid(&[
             -1e30,
             -87.5,
             -30.0,
@@ -727,15 +740,9 @@ mod tests {
             f32::MIN_POSITIVE,
             -f32::MIN_POSITIVE,
         ]);
-        let exact = |x: f32| {
-            let x = f64::from(x);
+        let worst = worst_error(&xs, gelu_f32, |x| {
             0.5 * x * (1.0 + candle_core::cpu::erf::erf_f64(x * std::f64::consts::FRAC_1_SQRT_2))
-        };
-        let mut worst = 0.0f64;
-        for &x in &xs {
-            let d = (f64::from(gelu_f32(x)) - exact(x)).abs() / f64::from(x.abs()).max(1.0);
-            worst = worst.max(d);
-        }
+        });
         assert!(worst < 1e-6, "worst |Δ| / max(1, |x|) = {worst:e}");
         assert!(gelu_f32(f32::NAN).is_nan());
         assert_eq!(gelu_f32(f32::INFINITY), f32::INFINITY);
@@ -763,17 +770,8 @@ mod tests {
 
     #[test]
     fn f32_inference_mish_is_within_1e6_of_the_exact_one_and_keeps_special_values() {
-        let mut xs: Vec<f32> = (-12_000..=12_000).map(|i| i as f32 * 1e-3).collect();
-        xs.extend([-1e30, -90.0, -87.0, -50.0, 19.9, 20.1, 50.0, 90.0, 1e30]);
-        let exact = |x: f32| {
-            let x = f64::from(x);
-            x * x.exp().ln_1p().tanh()
-        };
-        let mut worst = 0.0f64;
-        for &x in &xs {
-            let d = (f64::from(mish_f32(x)) - exact(x)).abs() / f64::from(x.abs()).max(1.0);
-            worst = worst.max(d);
-        }
+        let xs = activation_grid(&[-1e30, -90.0, -87.0, -50.0, 19.9, 20.1, 50.0, 90.0, 1e30]);
+        let worst = worst_error(&xs, mish_f32, |x| x * x.exp().ln_1p().tanh());
         assert!(worst < 1e-6, "worst |Δ| / max(1, |x|) = {worst:e}");
         assert!(mish_f32(f32::NAN).is_nan());
         assert_eq!(mish_f32(f32::INFINITY), f32::INFINITY);

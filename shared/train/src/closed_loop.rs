@@ -1,6 +1,6 @@
 //! Closed-loop evaluation of a trained policy in the built-in simulator, in process: the simulator
 //! steps as the policy acts, each inference's chunk of 8 actions executed before the next
-//! observation (R's `n_action_steps`), until the task's own success rule holds or its step limit is
+//! observation (DP's `n_action_steps`; fewer with `action_steps`), until the task's own success rule holds or its step limit is
 //! used up. Deterministic for a seed: the spawn, the frozen networks and the DDIM noise (seeded by
 //! episode seed and inference index) are all fixed, so the same command gives the same table.
 //!
@@ -25,6 +25,10 @@ pub struct EvalOptions {
     pub seed_start: u64,
     /// Policy inferences per key frame (`r3dp`); `None`: the τ it was trained with.
     pub tau: Option<u64>,
+    /// Steps of each chunk executed before the next observation (1 ..= 8); `None`: all 8, as the
+    /// policies are trained (Diffusion Policy's `n_action_steps`). Fewer re-observe sooner, at the
+    /// cost of more inferences; an evaluation-time choice only (the network is the same).
+    pub action_steps: Option<usize>,
     /// Write the first `gif_episodes` episodes to this GIF.
     pub gif: Option<PathBuf>,
     pub gif_episodes: usize,
@@ -76,6 +80,8 @@ pub struct EvalInfo {
     pub task: Task,
     pub policy_step: u64,
     pub tau: Option<u64>,
+    /// Steps of each chunk executed per inference.
+    pub action_steps: usize,
     pub seed_start: u64,
     pub per_episode: Vec<EpisodeResult>,
     pub aggregated: Aggregate,
@@ -138,11 +144,19 @@ fn side_by_side(views: &[r3dp_sim::View]) -> (Vec<u8>, u16, u16) {
     (out, total_w as u16, h as u16)
 }
 
+/// How each episode runs the policy: τ (R3DP's inferences per key frame) and the chunk steps
+/// executed per inference, both resolved from [`EvalOptions`].
+#[derive(Clone, Copy)]
+struct Deploy {
+    tau: Option<u64>,
+    action_steps: usize,
+}
+
 /// Runs one episode; `frames` collects GIF frames (every second step) when given.
 fn episode(
     net: &PolicyNet,
     source: Option<&FeatureSource>,
-    tau: Option<u64>,
+    Deploy { tau, action_steps }: Deploy,
     task: Task,
     seed: u64,
     ix: usize,
@@ -188,7 +202,7 @@ fn episode(
         inferences += 1;
         for (k, a) in chunk
             .chunks_exact(ACTION_DIM)
-            .take(N_ACTION_STEPS)
+            .take(action_steps)
             .enumerate()
         {
             env.step(a)?;
@@ -202,7 +216,7 @@ fn episode(
                 break 'run false;
             }
             if k % 2 == 1
-                && k + 1 < N_ACTION_STEPS
+                && k + 1 < action_steps
                 && let Some(f) = frames.as_deref_mut()
             {
                 f.push(side_by_side(&env.render()));
@@ -260,6 +274,12 @@ pub fn evaluate(
     if opts.tau == Some(0) {
         return Err(Error::Invalid("--tau must be at least 1".into()));
     }
+    let action_steps = opts.action_steps.unwrap_or(N_ACTION_STEPS);
+    if !(1..=N_ACTION_STEPS).contains(&action_steps) {
+        return Err(Error::Invalid(format!(
+            "--action-steps {action_steps}: expected 1 to {N_ACTION_STEPS} (the chunk's length)"
+        )));
+    }
     let source = FeatureSource::for_variant(net.info.variant, &net.info.features)?;
     let tau = match &source {
         Some(FeatureSource::Chained { tau, .. }) => Some(opts.tau.unwrap_or(*tau)),
@@ -274,7 +294,7 @@ pub fn evaluate(
         let r = episode(
             net,
             source.as_ref(),
-            tau,
+            Deploy { tau, action_steps },
             opts.task,
             seed,
             ix,
@@ -307,6 +327,7 @@ pub fn evaluate(
         task: opts.task,
         policy_step: net.info.provenance.step,
         tau,
+        action_steps,
         seed_start: opts.seed_start,
         aggregated: Aggregate {
             n_episodes: n,
@@ -331,13 +352,14 @@ pub fn markdown(e: &EvalInfo) -> String {
     let a = &e.aggregated;
     let tau = e.tau.map_or("—".into(), |t| t.to_string());
     format!(
-        "| policy | variant | task | τ | episodes (seeds) | success | 95 % CI | mean steps to success | grasped |\n\
-         |---|---|---|---|---|---|---|---|---|\n\
-         | {} (step {}) | {} | {} | {tau} | {} ({}–{}) | **{:.0} %** ({}/{}) | {:.1}–{:.1} % | {} | {:.0} % |\n",
+        "| policy | variant | task | τ | action steps | episodes (seeds) | success | 95 % CI | mean steps to success | grasped |\n\
+         |---|---|---|---|---|---|---|---|---|---|\n\
+         | {} (step {}) | {} | {} | {tau} | {} | {} ({}–{}) | **{:.0} %** ({}/{}) | {:.1}–{:.1} % | {} | {:.0} % |\n",
         e.policy.display(),
         e.policy_step,
         e.variant,
         e.task,
+        e.action_steps,
         a.n_episodes,
         e.seed_start,
         e.seed_start + a.n_episodes as u64 - 1,

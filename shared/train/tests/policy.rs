@@ -140,6 +140,7 @@ fn evaluation_is_deterministic_for_its_seeds_and_refuses_training_seeds() {
         episodes: 2,
         seed_start,
         tau: None,
+        action_steps: None,
         gif: None,
         gif_episodes: 0,
     };
@@ -152,6 +153,40 @@ fn evaluation_is_deterministic_for_its_seeds_and_refuses_training_seeds() {
             .iter()
             .all(|r| r.inferences > 0 && r.steps > 0)
     );
+    // All 8 steps of a chunk by default: one inference per started chunk of 8 steps.
+    assert_eq!(a.action_steps, 8);
+    for r in &a.per_episode {
+        assert_eq!(r.inferences, u64::from(r.steps).div_ceil(8), "{r:?}");
+    }
+    // Fewer executed steps re-observe sooner: one inference per 3 steps (the last chunk may be cut).
+    let short = closed_loop::evaluate(
+        weights,
+        &net,
+        &EvalOptions {
+            action_steps: Some(3),
+            ..opts(1000)
+        },
+        &mut |_, _, _| {},
+    )
+    .unwrap();
+    assert_eq!(short.action_steps, 3);
+    for r in &short.per_episode {
+        assert_eq!(r.inferences, u64::from(r.steps).div_ceil(3), "{r:?}");
+    }
+    for bad in [0, 9] {
+        let e = closed_loop::evaluate(
+            weights,
+            &net,
+            &EvalOptions {
+                action_steps: Some(bad),
+                ..opts(1000)
+            },
+            &mut |_, _, _| {},
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("expected 1 to 8"), "{e}");
+    }
     // Another seed range is another roll-out (other spawns, other noise).
     let c = closed_loop::evaluate(weights, &net, &opts(2000), &mut |_, _, _| {}).unwrap();
     assert_ne!(
@@ -309,6 +344,7 @@ fn the_3d_variants_train_on_cached_features_and_evaluate_at_any_tau() {
             episodes: 1,
             seed_start: 50,
             tau,
+            action_steps: None,
             gif: None,
             gif_episodes: 0,
         };
