@@ -1,7 +1,7 @@
 //! Closed-loop evaluation of a trained policy in the built-in simulator, in process: the simulator
 //! steps as the policy acts, each inference's chunk of 8 actions executed before the next
-//! observation (DP's `n_action_steps`; fewer with `action_steps`), until the task's own success rule holds or its step limit is
-//! used up. Deterministic for a seed: the spawn, the frozen networks and the DDIM noise (seeded by
+//! observation (DP's `n_action_steps`; fewer with `action_steps`), until the task's own success
+//! rule holds or its step limit is used up. Deterministic for a seed: the spawn, the frozen networks and the DDIM noise (seeded by
 //! episode seed and inference index) are all fixed, so the same command gives the same table.
 //!
 //! The output follows LeRobot's `eval_info.json` (per-episode seed, success, steps, reward; the
