@@ -152,9 +152,11 @@ pub fn check(p: &Pipeline) -> Result<Option<Bundle>, SettingsError> {
         ));
     }
     if info.variant == Variant::R3dp && p.camera.source == Source::Sim {
-        // TFPNet was chained once per policy inference in training (every `n_action_steps`
-        // control steps); replanning every step would chain it over other image pairs. (A replay
-        // publishes its frames as recorded.)
+        // TFPNet was chained once per policy inference in training; replanning every control step
+        // would chain it over image pairs one period apart, which it never saw. (Fewer than the
+        // trained 8 executed steps per chunk — `n_action_steps`, 1–8 — still chain it once per
+        // observation, as `r3dp eval policy --action-steps` does. A replay publishes its frames as
+        // recorded.)
         if p.execution != Execution::Chunk {
             return Err(at(
                 "pipeline.execution",
@@ -164,16 +166,6 @@ pub fn check(p: &Pipeline) -> Result<Option<Bundle>, SettingsError> {
                      execution = \"chunk\"",
                     r3dp_models::policy::N_ACTION_STEPS,
                     p.execution.as_str()
-                ),
-            ));
-        }
-        if p.n_action_steps as usize != r3dp_models::policy::N_ACTION_STEPS {
-            return Err(at(
-                "pipeline.n_action_steps",
-                format!(
-                    "{}: the bundle's r3dp policy was trained with TFPNet chained every {} steps",
-                    p.n_action_steps,
-                    r3dp_models::policy::N_ACTION_STEPS
                 ),
             ));
         }
@@ -230,9 +222,17 @@ mod tests {
         );
         assert!(b.tfpnet.as_ref().unwrap().ends_with("tfpnet.safetensors"));
         assert!(check(&Pipeline::default()).unwrap().is_none());
-        // Lockstep and inline at τ > 1 run R3DP as well.
+        // Lockstep and inline at τ > 1 run R3DP as well, and so does executing fewer of each
+        // chunk's steps (re-observing sooner, TFPNet chained once per observation).
         for mode in [Mode::Lockstep, Mode::Inline] {
             let p = Pipeline { mode, ..fitting() };
+            check(&p).unwrap();
+        }
+        for n_action_steps in [1, 4, 8] {
+            let p = Pipeline {
+                n_action_steps,
+                ..fitting()
+            };
             check(&p).unwrap();
         }
     }
@@ -258,11 +258,6 @@ mod tests {
                 "pipeline.execution",
                 Box::new(|p| p.execution = Execution::Receding),
                 "chained once per chunk",
-            ),
-            (
-                "pipeline.n_action_steps",
-                Box::new(|p| p.n_action_steps = 4),
-                "every 8 steps",
             ),
             ("pipeline.width", Box::new(|p| p.width = 210), "224×126"),
             (

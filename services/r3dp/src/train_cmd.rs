@@ -162,8 +162,8 @@ pub struct EvalPolicyArgs {
     #[arg(long)]
     tau: Option<u64>,
     /// Steps of each 8-step chunk executed before the next observation (default: all 8, as the
-    /// policies are trained); fewer re-observe sooner. In process only.
-    #[arg(long, value_parser = clap::value_parser!(u64).range(1..=8), conflicts_with = "live")]
+    /// policies are trained; with --live: the config's `n_action_steps`); fewer re-observe sooner.
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..=8))]
     action_steps: Option<u64>,
     /// Write eval_info.json, the table (eval.md) and the GIF here (with --live: the run's output
     /// folder, overriding the config's `out`).
@@ -194,6 +194,7 @@ pub fn eval_policy(a: EvalPolicyArgs) -> Result<i32> {
             crate::up_cmd::LiveOverrides {
                 mode: a.mode,
                 tau: a.tau,
+                n_action_steps: a.action_steps.map(|n| n as u32),
                 bundle: a.checkpoint.clone(),
                 out: a.out.clone(),
             },

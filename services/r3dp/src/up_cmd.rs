@@ -88,11 +88,13 @@ pub fn up(a: UpArgs) -> Result<i32> {
     finish(&config, &run)
 }
 
-/// What `r3dp eval policy --live` may override in the config: mode, τ, the bundle and the output
-/// folder (the naive row runs the DP+VGGT+MVFF bundle with `--mode inline --tau 1`).
+/// What `r3dp eval policy --live` may override in the config: mode, τ, the executed steps of each
+/// chunk, the bundle and the output folder (the naive row runs the DP+VGGT+MVFF bundle with
+/// `--mode inline --tau 1`).
 pub struct LiveOverrides {
     pub mode: Option<r3dp_settings::Mode>,
     pub tau: Option<u64>,
+    pub n_action_steps: Option<u32>,
     pub bundle: Option<PathBuf>,
     pub out: Option<PathBuf>,
 }
@@ -104,6 +106,7 @@ pub fn eval_live(file: &std::path::Path, episodes: u64, o: LiveOverrides) -> Res
     let overrides = Overrides {
         mode: o.mode,
         tau: o.tau,
+        n_action_steps: o.n_action_steps,
         out: o.out,
         duration: Some(0.0),
         ..Overrides::default()
@@ -171,13 +174,17 @@ pub fn eval_live(file: &std::path::Path, episodes: u64, o: LiveOverrides) -> Res
     }
     r3dp_transport::shutdown::install()?;
     println!(
-        "r3dp eval policy --live {}: {} ({} {}, τ = {}, {} execution) on {} seeds {}–{}",
+        "r3dp eval policy --live {}: {} ({} {}, τ = {}, {} execution{}) on {} seeds {}–{}",
         config.file,
         bundle.policy.display(),
         bundle.info.variant.name(),
         p.mode.as_str(),
         p.tau,
         p.execution.as_str(),
+        match p.execution {
+            r3dp_settings::Execution::Chunk => format!(", {} steps per chunk", p.n_action_steps),
+            _ => String::new(),
+        },
         p.camera.task,
         seeds.start,
         seeds.end - 1

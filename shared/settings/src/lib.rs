@@ -269,6 +269,8 @@ pub struct Overrides {
     pub namespace: Option<String>,
     pub mode: Option<Mode>,
     pub tau: Option<u64>,
+    /// Steps of each chunk executed before the next observation (chunk execution).
+    pub n_action_steps: Option<u32>,
     pub seed: Option<u64>,
     /// Seconds; 0 = until interrupted.
     pub duration: Option<f64>,
@@ -285,6 +287,7 @@ impl Overrides {
             (self.namespace.is_some(), "pipeline.namespace"),
             (self.mode.is_some(), "pipeline.mode"),
             (self.tau.is_some(), "pipeline.tau"),
+            (self.n_action_steps.is_some(), "pipeline.n_action_steps"),
             (self.seed.is_some(), "pipeline.seed"),
             (self.duration.is_some(), "pipeline.duration"),
             (self.out.is_some(), "pipeline.out"),
@@ -380,6 +383,9 @@ impl Pipeline {
         }
         if let Some(v) = o.tau {
             self.tau = v;
+        }
+        if let Some(v) = o.n_action_steps {
+            self.n_action_steps = v;
         }
         if let Some(v) = o.seed {
             self.seed = v;
@@ -845,6 +851,18 @@ mod tests {
             .unwrap_err();
         assert_eq!(e.key, "pipeline.tau");
         assert_eq!(p, Pipeline::default(), "a failed override changes nothing");
+        for (steps, ok) in [(0, false), (4, true), (9, false)] {
+            let o = Overrides {
+                n_action_steps: Some(steps),
+                ..Overrides::default()
+            };
+            assert_eq!(o.keys(), ["pipeline.n_action_steps"]);
+            let mut q = Pipeline::default();
+            match q.apply(&o) {
+                Ok(()) => assert!(ok && q.n_action_steps == steps, "{steps}"),
+                Err(e) => assert!(!ok && e.key == "pipeline.n_action_steps", "{steps}: {e}"),
+            }
+        }
         let replay = Camera {
             source: Source::Replay,
             replay: Some("/nonexistent.mcap".into()),
