@@ -152,11 +152,12 @@ pub fn check(p: &Pipeline) -> Result<Option<Bundle>, SettingsError> {
         ));
     }
     if info.variant == Variant::R3dp && p.camera.source == Source::Sim {
-        // TFPNet was chained once per policy inference in training; replanning every control step
-        // would chain it over image pairs one period apart, which it never saw. (Fewer than the
-        // trained 8 executed steps per chunk — `n_action_steps`, 1–8 — still chain it once per
-        // observation, as `r3dp eval policy --action-steps` does. A replay publishes its frames as
-        // recorded.)
+        // TFPNet was chained once per policy inference in training, over observations 8 control
+        // periods apart; `receding` would silently turn that into every period, so it is refused.
+        // Fewer executed steps per chunk (`n_action_steps` 1–7) also chain it over closer
+        // observations, off the training distribution, but as a stated choice — the key says what
+        // it does, and 4 is measured (EVAL.md § Four action steps: better than 8, in process and
+        // live). A replay publishes its frames as recorded.
         if p.execution != Execution::Chunk {
             return Err(at(
                 "pipeline.execution",

@@ -142,6 +142,15 @@ pub fn eval_live(file: &std::path::Path, episodes: u64, o: LiveOverrides) -> Res
             return Ok(USAGE);
         }
     };
+    if o.n_action_steps.is_some() && p.execution != r3dp_settings::Execution::Chunk {
+        eprintln!(
+            "error: {}: --action-steps sets the steps executed per chunk; the config's execution \
+             is \"{}\", which replans every period: use execution = \"chunk\"",
+            config.file,
+            p.execution.as_str()
+        );
+        return Ok(USAGE);
+    }
     if p.camera.source != Source::Sim || episodes == 0 {
         eprintln!(
             "error: --live runs simulator episodes: the config's camera must be source = \"sim\" \

@@ -48,6 +48,7 @@ fn settings(
             "--speed" => p.camera.speed = value().parse().unwrap(),
             "--sim-seed" => p.camera.sim_seed = value().parse().unwrap(),
             "--bundle" => p.models.bundle = Some(value().into()),
+            "--n-action-steps" => p.n_action_steps = value().parse().unwrap(),
             "--execution" => {
                 p.execution =
                     <r3dp_settings::Execution as clap::ValueEnum>::from_str(&value(), false)
@@ -453,24 +454,33 @@ const BUNDLE_ON_SIM: [&str; 10] = [
 ];
 
 /// The shipped bundle through the five processes with chunk execution on simulated time: one
-/// observation frame per chunk, all 8 of whose steps are executed (none stale, no period without a
-/// step), and key frames every τ observations *of each episode* — they restart at the reset, so
-/// every R3DF derives from an S3DF of its own episode. 17 observations are 16 executed chunks,
-/// 128 control steps: more than pick-place's 120-step limit, so the run crosses a reset whether the
-/// policy succeeds or not.
+/// observation frame per chunk, all `n_action_steps` of whose steps are executed (none stale, no
+/// period without a step), and key frames every τ observations *of each episode* — they restart at
+/// the reset, so every R3DF derives from an S3DF of its own episode. At the trained 8 steps and at
+/// the default's 4: 17 and 33 observations are 128 control steps, more than pick-place's 120-step
+/// limit, so each run crosses a reset whether the policy succeeds or not.
 #[test]
 fn the_trained_bundle_executes_chunks_and_restarts_key_frames_at_every_episode() {
     let _one = one_pipeline();
-    let (frames, tau) = (17u64, 4u64);
+    for (steps, frames) in [(8u64, 17u64), (4, 33)] {
+        trained_bundle_in_chunks(steps, frames, 4);
+    }
+}
+
+/// One lockstep run of [`the_trained_bundle_executes_chunks_and_restarts_key_frames_at_every_episode`]:
+/// `frames` observations, `steps` executed per chunk, key frames every `tau`.
+fn trained_bundle_in_chunks(steps: u64, frames: u64, tau: u64) {
     let ns = Namespace::unique("bundle");
     let out = std::env::temp_dir().join(format!("r3dp-pipeline-{ns}"));
-    let common = BUNDLE_ON_SIM;
+    let n_steps = steps.to_string();
+    let mut common = BUNDLE_ON_SIM.to_vec();
+    common.extend(["--n-action-steps", n_steps.as_str()]);
     let mut p = Pipeline::start_all(&ns, "lockstep", tau, &out, &common, &[]);
     let tp = Transport::new(&ns, "test-taps").unwrap();
     let mut frames_in = frames_tap(&tp);
     let mut taps = Taps::open(&tp);
     let n = frames.to_string();
-    let mut cam_args = common.to_vec();
+    let mut cam_args = common.clone();
     cam_args.extend(["--frames", n.as_str(), "--wait-subscribers", "4"]);
     p.start_camera_with(&ns, "lockstep", tau, &out, &cam_args);
     let mut episode_frame = BTreeMap::new();
@@ -495,7 +505,11 @@ fn the_trained_bundle_executes_chunks_and_restarts_key_frames_at_every_episode()
         .copied()
         .filter(|&id| id > 0 && episode_frame[&id] == 0)
         .collect();
-    assert!(!resets.is_empty(), "no episode ended in 128 steps");
+    assert!(
+        !resets.is_empty(),
+        "{steps} steps: no episode ended in {} steps",
+        steps * (frames - 1)
+    );
     for id in ids {
         let ef = episode_frame[&id];
         let start = id - ef;
@@ -503,7 +517,7 @@ fn the_trained_bundle_executes_chunks_and_restarts_key_frames_at_every_episode()
         assert_eq!(
             seen.r3df_key[&id][0],
             start + ef - ef % tau,
-            "frame {id} (frame {ef} of the episode from {start}): key frame"
+            "{steps} steps: frame {id} (frame {ef} of the episode from {start}): key frame"
         );
     }
     let cam = stdout.remove("camera").unwrap();
@@ -514,18 +528,22 @@ fn the_trained_bundle_executes_chunks_and_restarts_key_frames_at_every_episode()
     let chunks = count_before(line, "chunks");
     assert_eq!(chunks, frames, "{line}");
     assert_eq!(count_before(line, "frames without a chunk"), 0, "{line}");
-    assert_eq!(count_before(line, "steps executed"), 8 * chunks, "{line}");
+    assert_eq!(
+        count_before(line, "steps executed"),
+        steps * chunks,
+        "{line}"
+    );
     assert_eq!(count_before(line, "stale steps"), 0, "{line}");
     assert_eq!(count_before(line, "periods held pose"), 0, "{line}");
-    // Every executed chunk runs its 8 periods, except that an episode's end cuts its chunk short
-    // (by at most 7).
+    // Every executed chunk runs its `steps` periods, except that an episode's end cuts its chunk
+    // short (by at most `steps − 1`).
     let ended = count_before(line, "episodes ended");
     assert!(ended as usize >= resets.len(), "{line}");
     let applied = count_before(line, "policy steps applied");
-    let full = 8 * (frames - 1);
+    let full = steps * (frames - 1);
     assert!(
-        applied <= full && applied + 7 * ended >= full,
-        "{applied} steps for {} executed chunks, {ended} episodes ended: {line}",
+        applied <= full && applied + (steps - 1) * ended >= full,
+        "{applied} steps for {} executed chunks of {steps}, {ended} episodes ended: {line}",
         frames - 1
     );
 }
