@@ -192,11 +192,14 @@ pub fn eval_policy(a: EvalPolicyArgs) -> Result<i32> {
             config,
             a.episodes as u64,
             crate::up_cmd::LiveOverrides {
-                mode: a.mode,
-                tau: a.tau,
-                n_action_steps: a.action_steps.map(|n| n as u32),
+                settings: r3dp_settings::Overrides {
+                    mode: a.mode,
+                    tau: a.tau,
+                    n_action_steps: a.action_steps.map(|n| n as u32),
+                    out: a.out.clone(),
+                    ..Default::default()
+                },
                 bundle: a.checkpoint.clone(),
-                out: a.out.clone(),
             },
         );
     }

@@ -88,15 +88,12 @@ pub fn up(a: UpArgs) -> Result<i32> {
     finish(&config, &run)
 }
 
-/// What `r3dp eval policy --live` may override in the config: mode, τ, the executed steps of each
-/// chunk, the bundle and the output folder (the naive row runs the DP+VGGT+MVFF bundle with
-/// `--mode inline --tau 1`).
+/// What `r3dp eval policy --live` may override in the config: settings (mode, τ, the executed
+/// steps of each chunk, the output folder) and the bundle (the naive row runs the DP+VGGT+MVFF
+/// bundle with `--mode inline --tau 1`).
 pub struct LiveOverrides {
-    pub mode: Option<r3dp_settings::Mode>,
-    pub tau: Option<u64>,
-    pub n_action_steps: Option<u32>,
+    pub settings: Overrides,
     pub bundle: Option<PathBuf>,
-    pub out: Option<PathBuf>,
 }
 
 /// `r3dp eval policy --live CONFIG --episodes N`: the config's bundle in closed loop through the
@@ -104,12 +101,8 @@ pub struct LiveOverrides {
 /// where they overlap the policy's training episodes); returns the exit code.
 pub fn eval_live(file: &std::path::Path, episodes: u64, o: LiveOverrides) -> Result<i32> {
     let overrides = Overrides {
-        mode: o.mode,
-        tau: o.tau,
-        n_action_steps: o.n_action_steps,
-        out: o.out,
         duration: Some(0.0),
-        ..Overrides::default()
+        ..o.settings.clone()
     };
     let Some(mut config) = load(Some(file), &overrides) else {
         return Ok(USAGE);
@@ -142,7 +135,7 @@ pub fn eval_live(file: &std::path::Path, episodes: u64, o: LiveOverrides) -> Res
             return Ok(USAGE);
         }
     };
-    if o.n_action_steps.is_some() && p.execution != r3dp_settings::Execution::Chunk {
+    if o.settings.n_action_steps.is_some() && p.execution != r3dp_settings::Execution::Chunk {
         eprintln!(
             "error: {}: --action-steps sets the steps executed per chunk; the config's execution \
              is \"{}\", which replans every period: use execution = \"chunk\"",
