@@ -14,6 +14,7 @@ mod memory;
 mod models;
 mod peer;
 mod pipeline;
+mod placement;
 mod plot;
 mod python_client;
 mod sim;
@@ -46,6 +47,9 @@ enum Cmd {
     /// The real pipeline through the supervisor: naive vs R3DP at each τ, own process and in line,
     /// obs-encoder and action latency, per-stage breakdown, CDF plot, transport — one report.
     Pipeline(pipeline::Args),
+    /// Which cores and thread counts the services should get: R3DP under several placements,
+    /// interleaved in rounds, each against the unpinned one with a bootstrap interval.
+    Placement(placement::Args),
     /// Fault recovery under `r3dp up`: `kill -9` and SIGSTOP of each service, then of the
     /// supervisor; time to ready, first output and a fresh action chunk, frames lost meanwhile.
     Faults(faults::Args),
@@ -99,6 +103,7 @@ fn main() {
         Cmd::TrainStep(a) => train_step::run(a),
         Cmd::Sim(a) => sim::run(a),
         Cmd::Pipeline(a) => pipeline::run(a),
+        Cmd::Placement(a) => placement::run(a),
         Cmd::Memory(a) => memory::run(a),
         Cmd::Faults(a) => faults::run(a),
         Cmd::PythonClient(a) => python_client::run(a),

@@ -28,7 +28,7 @@ use r3dp_supervisor::{Outcome, Supervisor};
 use r3dp_telemetry::Heartbeat;
 use r3dp_telemetry::{Histograms, Summary, write_atomic};
 use std::fmt::Write as _;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -139,14 +139,14 @@ fn ms(ns: f64) -> String {
     format!("{:.1}", ns / 1e6)
 }
 
-/// The recording to replay: the given one, or scripted pick-place episodes (seeds 0, 1, …), recorded
-/// once, enough of them to last `--seconds` at 10 Hz.
-fn recording(a: &Args) -> Result<PathBuf> {
-    let r = match a.recording.clone() {
+/// The recording to replay: `given`, or scripted pick-place episodes (seeds 0, 1, …) recorded once
+/// into `<out>/pipeline-recording/`, enough of them to last `seconds` at 10 Hz.
+pub(crate) fn recording(seconds: f64, given: Option<PathBuf>, out: &Path) -> Result<PathBuf> {
+    let r = match given {
         Some(r) => r,
         None => {
-            let dir = a.out.join("pipeline-recording");
-            let wanted = (a.seconds * 10.0).ceil() as u64 + 10;
+            let dir = out.join("pipeline-recording");
+            let wanted = (seconds * 10.0).ceil() as u64 + 10;
             let (mut frames, mut seed) = (0u64, 0u64);
             while frames < wanted {
                 let path = dir.join(format!("pick-place-{seed:04}.mcap"));
@@ -187,7 +187,7 @@ pub fn run(a: Args) -> Result<()> {
     } else {
         None
     };
-    let recording = recording(&a)?;
+    let recording = recording(a.seconds, a.recording.clone(), &a.out)?;
     // (system, in line, mode, τ); own and in-line runs of one system back to back.
     let mut plan = vec![(System::Naive, false, Mode::Naive, 1)];
     if !a.no_inline {
@@ -559,7 +559,7 @@ impl SplitMix {
 }
 
 /// Geometric mean of `ratios` and its bootstrap 95 % interval, resampling rounds.
-fn bootstrap(ratios: &[f64], seed: u64) -> (f64, f64, f64) {
+pub(crate) fn bootstrap(ratios: &[f64], seed: u64) -> (f64, f64, f64) {
     let logs: Vec<f64> = ratios.iter().map(|r| r.ln()).collect();
     let n = logs.len();
     let est = (logs.iter().sum::<f64>() / n as f64).exp();

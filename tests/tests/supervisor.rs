@@ -361,3 +361,45 @@ fn check_reports_file_line_and_key_and_exits_2() {
         .unwrap();
     assert_eq!(r.status.code(), Some(2));
 }
+
+/// The shipped configs pass `r3dp check` where they lie (their relative bundle paths resolve
+/// against the file), and an external source's silence timeout out of range is refused naming it.
+#[test]
+fn the_shipped_configs_check_and_an_external_timeout_out_of_range_is_refused() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let check = |file: &Path| {
+        Command::new(r3dp_tests::bin_dir().join("r3dp"))
+            .arg("check")
+            .arg(file)
+            .output()
+            .unwrap()
+    };
+    for name in ["default.toml", "external.toml"] {
+        let r = check(&root.join("configs").join(name));
+        assert!(
+            r.status.success(),
+            "{name}: {}",
+            String::from_utf8_lossy(&r.stderr)
+        );
+    }
+    let text = std::fs::read_to_string(root.join("configs/external.toml")).unwrap();
+    assert!(text.contains("source = \"external\""), "{text}");
+    let checkpoints = std::fs::canonicalize(root.join("checkpoints")).unwrap();
+    let bad = text
+        .replace(
+            "bundle = \"../checkpoints",
+            &format!("bundle = \"{}", checkpoints.display()),
+        )
+        .replace("external_timeout = 5.0", "external_timeout = 0.01");
+    assert!(bad.contains("external_timeout = 0.01"), "{bad}");
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("external.toml");
+    std::fs::write(&file, bad).unwrap();
+    let r = check(&file);
+    assert_eq!(r.status.code(), Some(2), "{r:?}");
+    let e = String::from_utf8_lossy(&r.stderr);
+    assert!(
+        e.contains("pipeline.camera.external_timeout: 0.01: expected 0.1 to 3600 seconds"),
+        "{e}"
+    );
+}

@@ -55,6 +55,17 @@ fn python_client_tests_pass_against_this_build() {
         out.status.success(),
         "the Python client's tests failed:\n{text}"
     );
-    // unittest prints "Ran N tests": all of them ran, none was skipped.
+    // unittest prints "Ran N tests": all of them ran (10 today), none was skipped.
+    let ran: usize = text
+        .lines()
+        .find_map(|l| {
+            l.strip_prefix("Ran ")?
+                .split_whitespace()
+                .next()?
+                .parse()
+                .ok()
+        })
+        .unwrap_or_else(|| panic!("no \"Ran N tests\" line:\n{text}"));
+    assert!(ran >= 10, "only {ran} Python tests ran:\n{text}");
     assert!(text.contains("OK") && !text.contains("skipped"), "{text}");
 }

@@ -3,7 +3,7 @@
 Lockstep mode (lossless streams, key frames fixed by the frame count), random weights, so the
 test is exact on any machine: 200 frames in, one action chunk per frame (one per inference) out,
 each naming its frame, carrying its capture time, the control period and stage times in pipeline
-order. Needs the ``r3dp`` binary: ``$R3DP_BIN``, else ``target/release/r3dp``.
+order; then the example loop (``PipelineEnv`` with the toy robot) for a few chunks. Needs the ``r3dp`` binary: ``$R3DP_BIN``, else ``target/release/r3dp``.
 """
 
 import os
@@ -18,10 +18,15 @@ import numpy as np
 
 from r3dp_client import (ActionSubscriber, FrameError, FramePublisher, PipelineNotRunning,
                          R3dpError)
+from r3dp_client.env import PipelineEnv, ToyRobot
 
 ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", ".."))
 BIN = os.environ.get("R3DP_BIN", os.path.join(ROOT, "target", "release", "r3dp"))
 FRAMES = 200
+#: Steps of the example loop (examples/connect_robot.py's PipelineEnv) run after the 200 frames.
+ENV_STEPS = 6
+#: Frames the pipeline gets in all: the 200, then the loop's reset and one per step.
+TOTAL = FRAMES + 1 + ENV_STEPS
 
 CONFIG = """
 [pipeline]
@@ -99,14 +104,39 @@ class ExternalSourceTest(unittest.TestCase):
             for service in ("policy", "fuser", "fast-encoder", "camera"):
                 m = re.search(rf"^{service}\s+(\d+)\s+(\d+)\s+(\d+)\s+\d+\s+(\d+)$", text, re.M)
                 self.assertIsNotNone(m, f"{service} row missing:\n{text[-4000:]}")
-                self.assertEqual(tuple(int(g) for g in m.groups()), (0, FRAMES, 0, 0), service)
+                self.assertEqual(tuple(int(g) for g in m.groups()), (0, TOTAL, 0, 0), service)
             with open(os.path.join(out, "camera", "camera.log")) as f:
                 camera_log = f.read()
-            self.assertIn(f"external source: received {FRAMES} frames", camera_log)
-            self.assertIn(f"{FRAMES} chunks, 0 frames without a chunk", camera_log)
+            self.assertIn(f"external source: received {TOTAL} frames", camera_log)
+            self.assertIn(f"{TOTAL} chunks, 0 frames without a chunk", camera_log)
             self.assertIn("external source: no frames for", camera_log)
             m = re.search(r"(\d+) silences", camera_log)
             self.assertTrue(m and int(m.group(1)) >= 1, camera_log[-2000:])
+
+    def run_example_loop(self, frames, actions):
+        """The example loop on the same pipeline: the toy robot observed once per chunk, 4 steps
+        of each executed (or skipped as stale by the camera's rule), every chunk answering the
+        frame the loop sent last."""
+        robot = ToyRobot(frames.height, frames.width, frames.views)
+        self.assertEqual(robot.proprio_dim, frames.proprio_dim)
+        env = PipelineEnv(robot, frames, actions, n_action_steps=4, chunk_timeout=120)
+        obs, info = env.reset(seed=0)
+        self.assertEqual(info["frame_id"], env.last_frame)
+        for _ in range(ENV_STEPS):
+            sent = env.last_frame
+            obs, reward, terminated, truncated, info = env.step()
+            self.assertEqual(info["obs_frame_id"], sent)
+            self.assertGreater(env.last_frame, sent)
+            self.assertEqual(len(obs), 4)  # images, K, T_cw, proprio
+        # The chunk of the loop's last observation, so that none is left in flight.
+        c = actions.next(timeout=120)
+        self.assertIsNotNone(c, f"no chunk for frame {env.last_frame}")
+        self.assertEqual(c.obs_frame_id, env.last_frame)
+        c.release()
+        self.assertEqual(env.executed + env.stale, 4 * ENV_STEPS)
+        self.assertEqual(robot.steps, env.executed)
+        self.assertGreater(env.executed, 0)
+        self.assertTrue(np.isfinite(robot.state).all())
 
     def run_client(self, out, up):
         resolved = os.path.join(out, "resolved.toml")
@@ -127,6 +157,12 @@ class ExternalSourceTest(unittest.TestCase):
             frames.send(img.astype(np.float32), K, T)
         with self.assertRaises(FrameError):
             frames.send(img, K[:, :2], T)
+        with self.assertRaises(FrameError):
+            frames.send(img[:, :-1], K, T)  # one row short
+        with self.assertRaises(FrameError):
+            frames.send(img[:, :, :-1], K, T)  # one column short
+        with self.assertRaises(FrameError):
+            frames.send(img, K, T, np.zeros(frames.proprio_dim + 1, np.float32))
         bad = K.copy()
         bad[1, 0, 0] = np.nan
         with self.assertRaises(FrameError):
@@ -167,6 +203,7 @@ class ExternalSourceTest(unittest.TestCase):
         self.assertEqual(frames.unreached, 0)
         # 199 chunks later, the kept view still reads its own chunk.
         self.assertTrue(np.array_equal(kept, kept_copy))
+        self.run_example_loop(frames, actions)
         frames.close()
         with self.assertRaises(R3dpError):
             frames.send(img, K, T)

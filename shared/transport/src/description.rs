@@ -4,8 +4,9 @@
 //! headers byte for byte as `r3dp-schemas` does, give iceoryx2 the same type names, sizes and
 //! alignments, open each stream's services with the same QoS, and find the namespace's files where
 //! [`Transport`](crate::Transport) puts them. [`wire_description`] writes all of that as JSON, read
-//! from the Rust definitions themselves (`offset_of!`, `size_of`, the QoS constants); a test keeps
-//! the committed file equal to it, and the Python tests check their `ctypes` mirrors against the
+//! from the Rust definitions themselves (`offset_of!`, `size_of`, each field's type through
+//! `WireField`, the QoS constants); a test keeps the committed file equal to it, another that the
+//! described fields fill each header, and the Python tests check their `ctypes` mirrors against the
 //! same file, so neither side can drift without a failing test.
 
 use crate::block::{BLOCK, Block};
@@ -23,19 +24,54 @@ use serde_json::{Value, json};
 /// Where the committed description lives, relative to the workspace root.
 pub const WIRE_JSON: &str = "schemas/wire.json";
 
-/// One field: name, byte offset, element type and array shape (`[]` for a scalar).
+/// A header field's element type and array shape, read from its Rust type — so a field whose type
+/// changes (even to one of the same size) changes the description.
+trait WireField {
+    /// The element's name in the description.
+    const ELEM: &'static str;
+    /// Array dimensions, outermost first (`[]` for a scalar).
+    fn shape() -> Vec<usize> {
+        Vec::new()
+    }
+}
+
+impl WireField for u32 {
+    const ELEM: &'static str = "u32";
+}
+impl WireField for u64 {
+    const ELEM: &'static str = "u64";
+}
+impl WireField for f64 {
+    const ELEM: &'static str = "f64";
+}
+impl WireField for MsgMeta {
+    const ELEM: &'static str = "MsgMeta";
+}
+impl<T: WireField, const N: usize> WireField for [T; N] {
+    const ELEM: &'static str = T::ELEM;
+    fn shape() -> Vec<usize> {
+        let mut s = vec![N];
+        s.extend(T::shape());
+        s
+    }
+}
+
+/// The element type and shape of the field `get` reads.
+fn element_of<S, T: WireField>(_get: fn(&S) -> &T) -> (&'static str, Vec<usize>) {
+    (T::ELEM, T::shape())
+}
+
+/// One field: name, byte offset, element type and array shape, all from the Rust definition.
 macro_rules! field {
-    ($ty:ty, $f:ident, $elem:expr) => {
-        field!($ty, $f, $elem, Vec::<usize>::new())
-    };
-    ($ty:ty, $f:ident, $elem:expr, $shape:expr) => {
+    ($ty:ty, $f:ident) => {{
+        let (elem, shape) = element_of(|h: &$ty| &h.$f);
         json!({
             "name": stringify!($f),
             "offset": offset_of!($ty, $f),
-            "type": $elem,
-            "shape": $shape,
+            "type": elem,
+            "shape": shape,
         })
-    };
+    }};
 }
 
 fn header<H: WireHeader>(fields: Vec<Value>) -> Value {
@@ -69,54 +105,39 @@ fn delivery(d: Delivery) -> Value {
 pub fn wire_description() -> String {
     let meta = header_of_meta();
     let frame = header::<FrameHeader>(vec![
-        field!(FrameHeader, meta, "MsgMeta"),
-        field!(FrameHeader, frame_id, "u64"),
-        field!(FrameHeader, t_capture_ns, "u64"),
-        field!(FrameHeader, num_views, "u32"),
-        field!(FrameHeader, height, "u32"),
-        field!(FrameHeader, width, "u32"),
-        field!(FrameHeader, pixel_format, "u32"),
-        field!(FrameHeader, proprio_len, "u32"),
-        field!(FrameHeader, episode_frame, "u32"),
-        field!(FrameHeader, intrinsics, "f64", [r3dp_schemas::MAX_VIEWS, 9]),
-        field!(
-            FrameHeader,
-            extrinsics,
-            "f64",
-            [r3dp_schemas::MAX_VIEWS, 16]
-        ),
+        field!(FrameHeader, meta),
+        field!(FrameHeader, frame_id),
+        field!(FrameHeader, t_capture_ns),
+        field!(FrameHeader, num_views),
+        field!(FrameHeader, height),
+        field!(FrameHeader, width),
+        field!(FrameHeader, pixel_format),
+        field!(FrameHeader, proprio_len),
+        field!(FrameHeader, episode_frame),
+        field!(FrameHeader, intrinsics),
+        field!(FrameHeader, extrinsics),
     ]);
     let tensor = header::<TensorHeader>(vec![
-        field!(TensorHeader, meta, "MsgMeta"),
-        field!(TensorHeader, source_frame_id, "u64"),
-        field!(TensorHeader, keyframe_id, "u64"),
-        field!(TensorHeader, t_capture_ns, "u64"),
-        field!(
-            TensorHeader,
-            stage_done_ns,
-            "u64",
-            [r3dp_schemas::MAX_STAGES]
-        ),
-        field!(TensorHeader, kind, "u32"),
-        field!(TensorHeader, dtype, "u32"),
-        field!(TensorHeader, rank, "u32"),
-        field!(TensorHeader, num_taps, "u32"),
-        field!(TensorHeader, shape, "u32", [r3dp_schemas::MAX_RANK]),
-        field!(TensorHeader, taps, "u32", [r3dp_schemas::MAX_TAPS]),
+        field!(TensorHeader, meta),
+        field!(TensorHeader, source_frame_id),
+        field!(TensorHeader, keyframe_id),
+        field!(TensorHeader, t_capture_ns),
+        field!(TensorHeader, stage_done_ns),
+        field!(TensorHeader, kind),
+        field!(TensorHeader, dtype),
+        field!(TensorHeader, rank),
+        field!(TensorHeader, num_taps),
+        field!(TensorHeader, shape),
+        field!(TensorHeader, taps),
     ]);
     let action = header::<ActionChunkHeader>(vec![
-        field!(ActionChunkHeader, meta, "MsgMeta"),
-        field!(ActionChunkHeader, obs_frame_id, "u64"),
-        field!(ActionChunkHeader, t_obs_ns, "u64"),
-        field!(ActionChunkHeader, dt_ns, "u64"),
-        field!(
-            ActionChunkHeader,
-            stage_done_ns,
-            "u64",
-            [r3dp_schemas::MAX_STAGES]
-        ),
-        field!(ActionChunkHeader, horizon, "u32"),
-        field!(ActionChunkHeader, action_dim, "u32"),
+        field!(ActionChunkHeader, meta),
+        field!(ActionChunkHeader, obs_frame_id),
+        field!(ActionChunkHeader, t_obs_ns),
+        field!(ActionChunkHeader, dt_ns),
+        field!(ActionChunkHeader, stage_done_ns),
+        field!(ActionChunkHeader, horizon),
+        field!(ActionChunkHeader, action_dim),
     ]);
     let header_name = |s: Stream| match s {
         Stream::Frames => "FrameHeader",
@@ -221,11 +242,11 @@ fn header_of_meta() -> Value {
         "size": size_of::<MsgMeta>(),
         "align": align_of::<MsgMeta>(),
         "fields": [
-            field!(MsgMeta, schema_version, "u32"),
-            field!(MsgMeta, header_bytes, "u32"),
-            field!(MsgMeta, seq, "u64"),
-            field!(MsgMeta, payload_bytes, "u64"),
-            field!(MsgMeta, t_send_ns, "u64"),
+            field!(MsgMeta, schema_version),
+            field!(MsgMeta, header_bytes),
+            field!(MsgMeta, seq),
+            field!(MsgMeta, payload_bytes),
+            field!(MsgMeta, t_send_ns),
         ],
     })
 }
@@ -265,6 +286,38 @@ mod tests {
              -p r3dp-transport wire_json` and review the diff",
             path.display()
         );
+    }
+
+    /// The headers are `Pod` (no padding), so the described fields, end to end, must fill each
+    /// header exactly: a field added to a struct but not to the description fails here.
+    #[test]
+    fn the_described_fields_tile_each_header_without_gaps() {
+        let v: Value = serde_json::from_str(&wire_description()).unwrap();
+        let headers = v["headers"].as_object().unwrap();
+        let elem_size = |t: &str| match t {
+            "u32" => 4,
+            "u64" | "f64" => 8,
+            other => headers[other]["size"].as_u64().unwrap(),
+        };
+        assert_eq!(headers.len(), 4);
+        for (name, h) in headers {
+            let mut end = 0;
+            for f in h["fields"].as_array().unwrap() {
+                assert_eq!(f["offset"].as_u64().unwrap(), end, "{name}.{}", f["name"]);
+                let count: u64 = f["shape"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .map(|d| d.as_u64().unwrap())
+                    .product();
+                end += elem_size(f["type"].as_str().unwrap()) * count;
+            }
+            assert_eq!(
+                end,
+                h["size"].as_u64().unwrap(),
+                "{name}: fields end before the header"
+            );
+        }
     }
 
     #[test]
