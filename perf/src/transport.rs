@@ -27,6 +27,13 @@ pub struct Args {
     /// Pin the producer to CPU 0 and the consumer to CPU 1.
     #[arg(long)]
     pin: bool,
+    /// Only these cases (default: all five).
+    #[arg(long, value_delimiter = ',')]
+    modes: Vec<Mode>,
+    /// The predict case's margin, µs: it wakes this long before a sample is due and spins until
+    /// this long after (CPU ≈ 2 · margin / period).
+    #[arg(long, default_value_t = 200)]
+    predict_margin_us: u64,
     /// Write `transport.md`, `transport.csv` and `transport-histograms.json` here.
     #[arg(long)]
     out: Option<PathBuf>,
@@ -41,6 +48,8 @@ impl Args {
             sizes: vec![64, 1 << 20, 4 << 20],
             gap_us: 2000,
             pin: false,
+            modes: Vec::new(),
+            predict_margin_us: 200,
             out: Some(out),
         }
     }
@@ -55,7 +64,7 @@ pub enum Mode {
     /// iceoryx2 event wake-up, then the consumer reads every payload byte.
     IoxEventRead,
     /// iceoryx2, consumer sleeps until just before the next sample is due, then spins
-    /// (`WaitStrategy::Predict`, margin `PREDICT_MARGIN`).
+    /// (`WaitStrategy::Predict`, margin `--predict-margin-us`).
     IoxPredict,
     /// Unix domain stream socket, blocking `read_exact` of the whole message.
     Uds,
@@ -74,7 +83,7 @@ impl Mode {
             Mode::IoxEvent => "iceoryx2 zero-copy (event wake-up)",
             Mode::IoxPoll => "iceoryx2 zero-copy (busy-poll)",
             Mode::IoxPredict => {
-                "iceoryx2 zero-copy (predict: sleep, then spin 200 µs around the due time)"
+                "iceoryx2 zero-copy (predict: sleep, then spin ± margin around the due time)"
             }
             Mode::IoxEventRead => "iceoryx2 zero-copy (event) + read payload",
             Mode::Uds => "unix domain socket (copy)",
@@ -97,10 +106,10 @@ pub struct RxArgs {
     endpoint: String,
     #[arg(long)]
     pin: bool,
+    /// The predict case's margin, µs.
+    #[arg(long, default_value_t = 200)]
+    predict_margin_us: u64,
 }
-
-/// `WaitStrategy::Predict`'s margin in the benchmark: above this VM's sleep-to-wake jitter.
-const PREDICT_MARGIN: Duration = Duration::from_micros(200);
 
 /// CPU seconds (user + system) this process has used.
 fn cpu_seconds() -> f64 {
@@ -154,26 +163,35 @@ pub fn run(args: Args) -> Result<()> {
     let mut rows = Vec::new();
     for &size in &args.sizes {
         for mode in Mode::ALL {
+            if !args.modes.is_empty() && !args.modes.contains(&mode) {
+                continue;
+            }
             eprintln!("measuring {} for {} ...", mode.label(), stage(size));
-            let (h, cpu) = measure(&exe, &args, mode, size)
+            let (h, cpu, caught) = measure(&exe, &args, mode, size)
                 .with_context(|| format!("{} at {}", mode.label(), stage(size)))?;
             let name = format!("{} | {}", stage(size), mode.label());
             all.merge_prefixed(&name, &h)?;
             let mut s = h.summaries().pop().context("no samples recorded")?;
             s.stage = name;
-            rows.push((size, mode, s, cpu));
+            rows.push((size, mode, s, cpu, caught));
         }
     }
     let summaries: Vec<_> = rows.iter().map(|r| r.2.clone()).collect();
     let table = render_table(&summaries);
     // The consumer's CPU while it waits: what each wake-up strategy costs.
+    // Where the consumer was when each measured sample came: spinning for it, or asleep on the
+    // event (the rest were there at once).
     let mut cpu_table = String::from(
-        "| size | case | consumer CPU (share of one core) | p50 µs | p99 µs |\n\
-         |---|---|---|---|---|\n",
+        "| size | case | consumer CPU (share of one core) | p50 µs | p99 µs | caught spinning / asleep |\n\
+         |---|---|---|---|---|---|\n",
     );
-    for (_, _, s, cpu) in &rows {
+    for (_, _, s, cpu, caught) in &rows {
+        let caught = caught.map_or("-".into(), |(spun, slept, n)| {
+            let pct = |k: u64| 100.0 * k as f64 / n.max(1) as f64;
+            format!("{:.0} % / {:.0} %", pct(spun), pct(slept))
+        });
         cpu_table.push_str(&format!(
-            "| {} | {:.1} % | {:.1} | {:.1} |\n",
+            "| {} | {:.1} % | {:.1} | {:.1} | {caught} |\n",
             s.stage,
             cpu * 100.0,
             s.p50_ns as f64 / 1e3,
@@ -203,9 +221,9 @@ pub fn run(args: Args) -> Result<()> {
     if let Some(dir) = &args.out {
         let md = format!(
             "```\n{table}```\n\n{cpu_table}\n{ratios}\nsamples per case: {} (+{} warm-up), gap {} µs, \
-             pinned: {}; CPU = the consumer's user + system time over its measured samples' wall \
-             time\n",
-            args.samples, args.warmup, args.gap_us, args.pin
+             pinned: {}, predict margin {} µs; CPU = the consumer's user + system time over its \
+             measured samples' wall time\n",
+            args.samples, args.warmup, args.gap_us, args.pin, args.predict_margin_us
         );
         write_atomic(&dir.join("transport.md"), md.as_bytes())?;
         write_atomic(
@@ -222,12 +240,16 @@ pub fn run(args: Args) -> Result<()> {
 }
 
 /// Runs one case: spawn the receiver, produce, collect its histogram.
+/// Of a case's measured samples: caught spinning, caught asleep, in all.
+type Caught = (u64, u64, u64);
+
+/// One case: the consumer's histogram, its CPU share, and for iceoryx2 cases where it caught them.
 fn measure(
     exe: &std::path::Path,
     args: &Args,
     mode: Mode,
     size: usize,
-) -> Result<(Histograms, f64)> {
+) -> Result<(Histograms, f64, Option<Caught>)> {
     let endpoint = match mode {
         Mode::Uds => std::env::temp_dir()
             .join(format!("r3dp-perf-{}-{size}.sock", std::process::id()))
@@ -257,6 +279,7 @@ fn measure(
             &endpoint,
         ])
         .args(if args.pin { &["--pin"][..] } else { &[][..] })
+        .args(["--predict-margin-us", &args.predict_margin_us.to_string()])
         .stdout(Stdio::piped())
         .spawn()
         .context("spawning the receiver")?;
@@ -265,7 +288,7 @@ fn measure(
         Some(l) => produce_uds(l, size, total, gap),
         None => produce_iox(&endpoint, size, total, gap),
     };
-    let (mut out, mut cpu) = (String::new(), String::new());
+    let (mut out, mut cpu, mut caught) = (String::new(), String::new(), String::new());
     let mut lines = BufReader::new(child.stdout.take().expect("piped"));
     lines
         .read_line(&mut out)
@@ -273,6 +296,9 @@ fn measure(
     lines
         .read_line(&mut cpu)
         .context("reading the receiver's CPU use")?;
+    lines
+        .read_line(&mut caught)
+        .context("reading the receiver's wake-up counts")?;
     let status = child.wait()?;
     if mode == Mode::Uds {
         let _ = std::fs::remove_file(&endpoint);
@@ -285,7 +311,16 @@ fn measure(
         .trim()
         .parse()
         .with_context(|| format!("the receiver's CPU fraction {cpu:?}"))?;
-    Ok((Histograms::from_json(out.trim())?, cpu))
+    let caught: Vec<u64> = caught
+        .split_whitespace()
+        .map(str::parse)
+        .collect::<Result<_, _>>()
+        .with_context(|| format!("the receiver's wake-up counts {caught:?}"))?;
+    let caught = match caught[..] {
+        [spun, slept, n] if mode != Mode::Uds => Some((spun, slept, n)),
+        _ => None,
+    };
+    Ok((Histograms::from_json(out.trim())?, cpu, caught))
 }
 
 fn produce_iox(ns: &str, size: usize, total: usize, gap: Duration) -> Result<()> {
@@ -343,6 +378,8 @@ pub fn rx(a: RxArgs) -> Result<()> {
     let mut h = Histograms::new();
     // CPU and wall time from the first measured sample on.
     let mut from: Option<(f64, std::time::Instant)> = None;
+    // Of the measured samples: caught spinning, caught asleep, in all (iceoryx2 cases).
+    let mut caught: Caught = (0, 0, 0);
     let mut record = |i: usize, t_send: u64, now: u64| {
         if i + 1 == a.warmup.max(1) {
             from = Some((cpu_seconds(), std::time::Instant::now()));
@@ -371,15 +408,22 @@ pub fn rx(a: RxArgs) -> Result<()> {
             match mode {
                 Mode::IoxPoll => sub.set_wait_strategy(WaitStrategy::BusyPoll),
                 Mode::IoxPredict => sub.set_wait_strategy(WaitStrategy::Predict {
-                    margin: PREDICT_MARGIN,
+                    margin: Duration::from_micros(a.predict_margin_us),
                 }),
                 _ => {}
             }
             let mut sink = 0u64;
             for i in 0..a.count {
+                let before = sub.stats();
                 let s = sub
                     .wait_next(Duration::from_secs(30))?
                     .with_context(|| format!("sample {i} did not arrive"))?;
+                if i >= a.warmup {
+                    let after = sub.stats();
+                    caught.0 += after.caught_spinning - before.caught_spinning;
+                    caught.1 += after.caught_sleeping - before.caught_sleeping;
+                    caught.2 += 1;
+                }
                 if mode == Mode::IoxEventRead {
                     sink = sink.wrapping_add(sum_words(s.payload()));
                 }
@@ -394,5 +438,6 @@ pub fn rx(a: RxArgs) -> Result<()> {
     });
     println!("{}", h.to_json());
     println!("{cpu:.4}");
+    println!("{} {} {}", caught.0, caught.1, caught.2);
     Ok(())
 }

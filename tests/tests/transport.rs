@@ -5,7 +5,7 @@ use r3dp_schemas::{
     Delivery, FrameHeader, MsgMeta, Namespace, SchemaError, Stream, TensorHeader, WireHeader,
 };
 use r3dp_tests::ChildGuard;
-use r3dp_transport::{Error, PortOptions, ReadMode, Transport, pattern, wait_any};
+use r3dp_transport::{Error, PortOptions, ReadMode, Transport, WaitStrategy, pattern, wait_any};
 use std::process::Command;
 use std::time::{Duration, Instant};
 
@@ -380,6 +380,86 @@ fn wait_any_wakes_on_whichever_subscriber_gets_a_sample() {
     assert!(wait_any(&[&fsub, &tsub], Duration::from_secs(5)).unwrap());
     assert!(tsub.has_pending() && !fsub.has_pending());
     let _ = &mut frames;
+}
+
+/// Each wait strategy says where it caught its samples — after sleeping on the event, while
+/// busy-polling, or in predict's spin window once two samples have given it the period. Samples
+/// come every 40 ms from a publisher on another thread; predict's ± 15 ms window is wide enough
+/// that timer jitter leaves most of them inside it (the first two always come by the event).
+#[test]
+fn each_wait_strategy_counts_where_it_caught_its_samples() {
+    const N: u64 = 12;
+    let delivery = Delivery::Lossless { depth: 4 };
+    for strategy in [
+        WaitStrategy::Event,
+        WaitStrategy::BusyPoll,
+        WaitStrategy::Predict {
+            margin: Duration::from_millis(15),
+        },
+    ] {
+        let ns = Namespace::unique("wait");
+        let tp = Transport::new(&ns, "rx").unwrap();
+        let mut sub = tp
+            .subscriber::<TensorHeader>(
+                Stream::Fused,
+                ReadMode::Queue,
+                PortOptions::default().delivery(delivery),
+            )
+            .unwrap();
+        sub.set_wait_strategy(strategy);
+        let tx_ns = ns.clone();
+        let tx = std::thread::spawn(move || {
+            let tp = Transport::new(&tx_ns, "tx").unwrap();
+            let mut p = tp
+                .publisher::<TensorHeader>(Stream::Fused, PortOptions::new(64).delivery(delivery))
+                .unwrap();
+            assert!(p.wait_for_subscribers(1, Duration::from_secs(10)).unwrap());
+            let mut h = TensorHeader {
+                kind: 1,
+                dtype: 1,
+                ..Default::default()
+            };
+            h.set_shape(&[16]); // 16 f32
+            for _ in 0..N {
+                std::thread::sleep(Duration::from_millis(40));
+                p.send_copy(h, &[0u8; 64]).unwrap();
+            }
+        });
+        for i in 0..N {
+            assert!(
+                sub.wait_next(Duration::from_secs(10)).unwrap().is_some(),
+                "{strategy:?}: sample {i} did not come"
+            );
+        }
+        tx.join().unwrap();
+        let s = sub.stats();
+        assert_eq!(s.received, N, "{strategy:?}");
+        // A sample already there when `wait_next` was called counts as neither.
+        assert!(
+            s.caught_spinning + s.caught_sleeping <= N,
+            "{strategy:?}: {s:?}"
+        );
+        match strategy {
+            WaitStrategy::Event => {
+                assert_eq!(s.caught_spinning, 0, "{s:?}");
+                assert!(s.caught_sleeping >= N / 2, "{s:?}");
+            }
+            WaitStrategy::BusyPoll => {
+                assert_eq!(s.caught_sleeping, 0, "{s:?}");
+                assert!(s.caught_spinning >= N / 2, "{s:?}");
+            }
+            WaitStrategy::Predict { .. } => {
+                assert!(
+                    s.caught_sleeping >= 2,
+                    "{s:?}: the first two come by the event"
+                );
+                assert!(
+                    s.caught_spinning >= N / 2,
+                    "{s:?}: predict never reached its window"
+                );
+            }
+        }
+    }
 }
 
 #[test]

@@ -36,6 +36,11 @@ pub struct SubscriberStats {
     pub rejected: u64,
     /// Times a new publisher took over the stream (e.g. after a restart).
     pub publisher_changes: u64,
+    /// Samples [`Subscriber::wait_next`] returned after spinning for them (busy-poll, or the
+    /// window of [`WaitStrategy::Predict`]) — how often the spin, not the event, caught one.
+    pub caught_spinning: u64,
+    /// Samples [`Subscriber::wait_next`] returned after sleeping on the event.
+    pub caught_sleeping: u64,
 }
 
 /// A received sample, read in place from shared memory. Holding it holds one of the subscriber's
@@ -227,8 +232,15 @@ impl<H: WireHeader> Subscriber<H> {
     /// Waits up to `timeout` for the next sample. Returns `Ok(None)` on timeout or shutdown request.
     pub fn wait_next(&mut self, timeout: Duration) -> Result<Option<Received<H>>> {
         let deadline = Instant::now() + timeout;
+        // How the last wait of this call ended: (spun, slept).
+        let mut last = (false, false);
         loop {
             if let Some(r) = self.try_next()? {
+                match last {
+                    (true, _) => self.stats.caught_spinning += 1,
+                    (_, true) => self.stats.caught_sleeping += 1,
+                    _ => {}
+                }
                 let now = Instant::now();
                 if let Some(prev) = self.arrived {
                     let gap = now - prev;
@@ -247,17 +259,25 @@ impl<H: WireHeader> Subscriber<H> {
             }
             let slice = (deadline - now).min(shutdown::POLL_SLICE);
             let due = self.arrived.zip(self.interval).map(|(a, i)| a + i);
-            match (self.strategy, due) {
-                (WaitStrategy::BusyPoll, _) => self.spin(now + slice),
+            last = match (self.strategy, due) {
+                (WaitStrategy::BusyPoll, _) => {
+                    self.spin(now + slice);
+                    (true, false)
+                }
                 (WaitStrategy::Predict { margin }, Some(due)) if now + margin < due => {
-                    // Asleep until just before the sample is due (or its event, if it is early).
-                    self.sleep((due - margin - now).min(slice))?;
+                    // Asleep until just before the sample is due, or its event if it is early.
+                    self.sleep_precise((due - margin - now).min(slice));
+                    (false, true)
                 }
                 (WaitStrategy::Predict { margin }, Some(due)) if now < due + margin => {
                     self.spin((due + margin).min(now + slice));
+                    (true, false)
                 }
-                _ => self.sleep(slice)?,
-            }
+                _ => {
+                    self.sleep(slice)?;
+                    (false, true)
+                }
+            };
         }
     }
 
@@ -268,6 +288,29 @@ impl<H: WireHeader> Subscriber<H> {
             Ok(_) | Err(ListenerWaitError::InterruptSignal) => Ok(()),
             Err(e) => Err(Error::io(&self.service, "wait", e)),
         }
+    }
+
+    /// Sleeps until the publisher's event or for `d`, whichever is first, on a high-resolution
+    /// timer (`ppoll`), then drains the event. Not [`Listener::timed_wait`]: that is a socket
+    /// receive timeout, which the kernel rounds up to its tick (4 ms at HZ = 250) — a
+    /// [`WaitStrategy::Predict`] sleep then never ended before the sample's event, so its spin
+    /// window was never reached (measured: 0 % of samples caught spinning).
+    fn sleep_precise(&self, d: Duration) {
+        // SAFETY: the descriptor is the listener's, open while `self` lives; ppoll only polls it.
+        let fd = unsafe { self.listener.file_descriptor().native_handle() };
+        let mut p = libc::pollfd {
+            fd,
+            events: libc::POLLIN,
+            revents: 0,
+        };
+        let ts = libc::timespec {
+            tv_sec: d.as_secs() as libc::time_t,
+            tv_nsec: d.subsec_nanos() as libc::c_long,
+        };
+        // SAFETY: one valid pollfd, a valid timespec, no signal mask. An interrupted or failed
+        // poll only ends the sleep early; the caller loops.
+        unsafe { libc::ppoll(&mut p, 1, &ts, std::ptr::null()) };
+        let _ = self.listener.try_wait(|_| {});
     }
 
     /// Spins on the buffer until a sample is there or `until`.

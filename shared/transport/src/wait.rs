@@ -13,11 +13,12 @@ pub enum WaitStrategy {
     Event,
     /// Spin on `receive` (µs latency, one core at 100 %).
     BusyPoll,
-    /// For periodic streams: sleep on the event until `margin` before the next sample is due (the
-    /// mean interval of the samples this subscriber waited for, an 1/8 exponential average), spin
-    /// until `margin` past it, then sleep on the event again. Busy-poll latency for samples that
-    /// come on time at a CPU cost of about `2 · margin / period`; a late or irregular sample costs
-    /// one event wake-up. Event wake-ups until two samples have given an interval.
+    /// For periodic streams: sleep on the event, with a high-resolution timeout, until `margin`
+    /// before the next sample is due (the mean interval of the samples this subscriber waited
+    /// for, an 1/8 exponential average), spin until `margin` past it, then sleep on the event
+    /// again. Busy-poll latency for samples that come on time at a CPU cost of about
+    /// `2 · margin / period`; an early, late or irregular sample costs one event wake-up. Event
+    /// wake-ups until two samples have given an interval.
     Predict {
         /// How early to start spinning, and how long past the due time to keep on.
         margin: Duration,
