@@ -135,7 +135,7 @@ impl Run {
     }
 }
 
-fn ms(ns: f64) -> String {
+pub(crate) fn ms(ns: f64) -> String {
     format!("{:.1}", ns / 1e6)
 }
 
@@ -164,6 +164,60 @@ pub(crate) fn recording(seconds: f64, given: Option<PathBuf>, out: &Path) -> Res
         }
     };
     std::fs::canonicalize(&r).with_context(|| format!("{}", r.display()))
+}
+
+/// One replay run of the benchmarks' pipeline (see [`run_replay`]).
+pub(crate) struct Replay<'a> {
+    pub mode: Mode,
+    pub tau: u64,
+    pub seconds: f64,
+    /// The recording the camera replays at 10 Hz.
+    pub recording: &'a Path,
+    /// Prefix of the run's fresh namespace.
+    pub namespace: &'a str,
+    /// The run's output folder.
+    pub out: PathBuf,
+}
+
+/// Runs the embedded default on the seeded CPU presets (receding execution, as RESULTS.md measures
+/// them) through the supervisor, the camera replaying `r.recording`; `place` then sets each node's
+/// cores and threads. Returns the services' merged histograms and each node's last heartbeat.
+pub(crate) fn run_replay(
+    r: Replay<'_>,
+    place: impl FnOnce(&mut Config),
+) -> Result<(Histograms, Vec<(String, Heartbeat)>)> {
+    let mut c = Config::embedded_default()?;
+    c.with_random_weights();
+    c.apply(&Overrides {
+        mode: Some(r.mode),
+        namespace: Some(r3dp_schemas::Namespace::unique(r.namespace).to_string()),
+        tau: Some(r.tau),
+        duration: Some(r.seconds),
+        out: Some(r.out),
+        camera: Some(Camera {
+            source: Source::Replay,
+            task: "pick-place".into(),
+            sim_seed: 0,
+            replay: Some(r.recording.to_path_buf()),
+            speed: 1.0,
+            ..Camera::default()
+        }),
+        ..Overrides::default()
+    })?;
+    place(&mut c);
+    let report = Supervisor::new(c.clone()).run()?;
+    if let Outcome::Failed(why) = &report.outcome {
+        anyhow::bail!("{why}");
+    }
+    let _ = r3dp_supervisor::report(&c, &report)?;
+    let file = c.pipeline.out.join("histograms.json");
+    let text = std::fs::read_to_string(&file).with_context(|| format!("{}", file.display()))?;
+    let beats = report
+        .nodes
+        .iter()
+        .filter_map(|n| Some((n.id.clone(), n.heartbeat.clone()?)))
+        .collect();
+    Ok((Histograms::from_json(&text)?, beats))
 }
 
 pub fn run(a: Args) -> Result<()> {
@@ -200,44 +254,10 @@ pub fn run(a: Args) -> Result<()> {
             plan.push((System::R3dp(t), true, Mode::Inline, t));
         }
     }
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let mut rounds: Vec<Run> = Vec::new();
     'rounds: for round in 0..a.rounds {
         for (i, &(system, inline, mode, tau)) in plan.iter().enumerate() {
-            let mut c = Config::embedded_default()?;
-            // The seeded presets, as RESULTS.md measured them.
-            c.with_random_weights();
-            c.apply(&Overrides {
-                mode: Some(mode),
-                namespace: Some(r3dp_schemas::Namespace::unique(&format!("perf{i}")).to_string()),
-                tau: Some(tau),
-                duration: Some(a.seconds),
-                out: Some(
-                    a.out
-                        .join("pipeline-runs")
-                        .join(format!("round{round}"))
-                        .join(format!("run{i}")),
-                ),
-                camera: Some(Camera {
-                    source: Source::Replay,
-                    task: "pick-place".into(),
-                    sim_seed: 0,
-                    replay: Some(recording.clone()),
-                    speed: 1.0,
-                    ..Camera::default()
-                }),
-                ..Overrides::default()
-            })?;
-            let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-            if !a.no_pin && cores >= 2 {
-                for n in &mut c.nodes {
-                    let core = if n.stage == Some(Stage::SlowEncoder) {
-                        cores - 1
-                    } else {
-                        0
-                    };
-                    n.cpu_affinity = Some(vec![core]);
-                }
-            }
             let placement = if inline { "in line" } else { "own process" };
             eprintln!(
                 "[round {}/{}, {}/{}] {} ({placement}): {} s …",
@@ -248,26 +268,42 @@ pub fn run(a: Args) -> Result<()> {
                 system.name(),
                 a.seconds
             );
-            let report = Supervisor::new(c.clone()).run()?;
-            if let Outcome::Failed(why) = &report.outcome {
-                anyhow::bail!("{} ({placement}): {why}", system.name());
-            }
-            let _ = r3dp_supervisor::report(&c, &report)?;
-            let file = c.pipeline.out.join("histograms.json");
-            let text =
-                std::fs::read_to_string(&file).with_context(|| format!("{}", file.display()))?;
+            let out = a
+                .out
+                .join("pipeline-runs")
+                .join(format!("round{round}"))
+                .join(format!("run{i}"));
+            let (hist, beats) = run_replay(
+                Replay {
+                    mode,
+                    tau,
+                    seconds: a.seconds,
+                    recording: &recording,
+                    namespace: &format!("perf{i}"),
+                    out,
+                },
+                |c| {
+                    if !a.no_pin && cores >= 2 {
+                        for n in &mut c.nodes {
+                            let core = if n.stage == Some(Stage::SlowEncoder) {
+                                cores - 1
+                            } else {
+                                0
+                            };
+                            n.cpu_affinity = Some(vec![core]);
+                        }
+                    }
+                },
+            )
+            .with_context(|| format!("{} ({placement})", system.name()))?;
             rounds.push(Run {
                 system,
                 inline,
                 round,
                 mode,
                 tau,
-                hist: Histograms::from_json(&text)?,
-                beats: report
-                    .nodes
-                    .iter()
-                    .filter_map(|n| Some((n.id.clone(), n.heartbeat.clone()?)))
-                    .collect(),
+                hist,
+                beats,
             });
             if r3dp_transport::shutdown::requested() {
                 break 'rounds;

@@ -7,11 +7,10 @@
 //! load the fast path meets (one frame per control period), the same input for every placement.
 //! `configs/default.toml`'s `cpu_affinity` and `RAYON_NUM_THREADS` follow what this measures.
 
-use crate::pipeline::{bootstrap, recording};
+use crate::pipeline::{Replay, bootstrap, ms, recording, run_replay};
 use anyhow::{Context, Result, ensure};
 use r3dp_schemas::Stage;
-use r3dp_supervisor::config::{Camera, Config, Mode, Overrides, Source};
-use r3dp_supervisor::{Outcome, Supervisor};
+use r3dp_supervisor::config::{Config, Mode};
 use r3dp_telemetry::{Histograms, Summary, write_atomic};
 use std::fmt::Write as _;
 use std::path::PathBuf;
@@ -40,7 +39,7 @@ pub struct Args {
 /// encoder, fuser, policy).
 #[derive(Clone, Copy, PartialEq, Eq)]
 enum Placement {
-    /// No affinity, one thread each (the embedded default before this benchmark).
+    /// No affinity, one thread each (the embedded default).
     Unpinned,
     /// The slow encoder on the last core, the fast path on core 0 (`r3dp-perf pipeline`'s).
     Split,
@@ -144,30 +143,6 @@ pub fn run(a: Args) -> Result<()> {
     let mut runs = Vec::new();
     'rounds: for round in 0..a.rounds {
         for (i, &placement) in Placement::ALL.iter().enumerate() {
-            let mut c = Config::embedded_default()?;
-            c.with_random_weights();
-            c.apply(&Overrides {
-                mode: Some(Mode::Realtime),
-                namespace: Some(r3dp_schemas::Namespace::unique(&format!("place{i}")).to_string()),
-                tau: Some(a.tau),
-                duration: Some(a.seconds),
-                out: Some(
-                    a.out
-                        .join("placement-runs")
-                        .join(format!("round{round}"))
-                        .join(format!("run{i}")),
-                ),
-                camera: Some(Camera {
-                    source: Source::Replay,
-                    task: "pick-place".into(),
-                    sim_seed: 0,
-                    replay: Some(recording.clone()),
-                    speed: 1.0,
-                    ..Camera::default()
-                }),
-                ..Overrides::default()
-            })?;
-            placement.apply(&mut c, cores);
             eprintln!(
                 "[round {}/{}, {}/{}] {}: {} s …",
                 round + 1,
@@ -177,25 +152,30 @@ pub fn run(a: Args) -> Result<()> {
                 placement.name(),
                 a.seconds
             );
-            let report = Supervisor::new(c.clone()).run()?;
-            if let Outcome::Failed(why) = &report.outcome {
-                anyhow::bail!("{}: {why}", placement.name());
-            }
-            let _ = r3dp_supervisor::report(&c, &report)?;
-            let file = c.pipeline.out.join("histograms.json");
-            let text =
-                std::fs::read_to_string(&file).with_context(|| format!("{}", file.display()))?;
-            let policy = report
-                .nodes
-                .iter()
-                .find(|n| n.id == "policy")
-                .and_then(|n| n.heartbeat.clone());
+            let out = a
+                .out
+                .join("placement-runs")
+                .join(format!("round{round}"))
+                .join(format!("run{i}"));
+            let (hist, beats) = run_replay(
+                Replay {
+                    mode: Mode::Realtime,
+                    tau: a.tau,
+                    seconds: a.seconds,
+                    recording: &recording,
+                    namespace: &format!("place{i}"),
+                    out,
+                },
+                |c| placement.apply(c, cores),
+            )
+            .with_context(|| placement.name())?;
+            let policy = beats.iter().find(|(id, _)| id == "policy").map(|(_, b)| b);
             runs.push(Run {
                 placement,
                 round,
-                hist: Histograms::from_json(&text)?,
-                chunks: policy.as_ref().map_or(0, |b| b.produced),
-                misses: policy.as_ref().map_or(0, |b| b.deadline_misses),
+                hist,
+                chunks: policy.map_or(0, |b| b.produced),
+                misses: policy.map_or(0, |b| b.deadline_misses),
             });
             if r3dp_transport::shutdown::requested() {
                 break 'rounds;
@@ -207,10 +187,6 @@ pub fn run(a: Args) -> Result<()> {
     write_atomic(&a.out.join("placement.md"), md.as_bytes())?;
     eprintln!("wrote {}", a.out.join("placement.md").display());
     Ok(())
-}
-
-fn ms(ns: u64) -> String {
-    format!("{:.1}", ns as f64 / 1e6)
 }
 
 fn render(runs: &[Run], a: &Args, cores: usize) -> String {
@@ -240,15 +216,15 @@ fn render(runs: &[Run], a: &Args, cores: usize) -> String {
         let _ = write!(s, "| {} |", p.name());
         let (mut chunks, mut misses) = (0, 0);
         for r in 0..n {
-            let cell = find(p, r)
-                .inspect(|x| {
-                    chunks += x.chunks;
-                    misses += x.misses;
-                })
-                .and_then(|x| x.summary("fuser.end_to_end"))
-                .map_or("-".into(), |x| {
-                    format!("{} / {}", ms(x.p50_ns), ms(x.p99_ns))
-                });
+            let Some(x) = find(p, r) else {
+                s += " - |";
+                continue;
+            };
+            chunks += x.chunks;
+            misses += x.misses;
+            let cell = x.summary("fuser.end_to_end").map_or("-".into(), |o| {
+                format!("{} / {}", ms(o.p50_ns as f64), ms(o.p99_ns as f64))
+            });
             let _ = write!(s, " {cell} |");
         }
         let _ = writeln!(s, " {chunks} | {misses} |");

@@ -239,11 +239,11 @@ pub fn run(args: Args) -> Result<()> {
     Ok(())
 }
 
-/// Runs one case: spawn the receiver, produce, collect its histogram.
 /// Of a case's measured samples: caught spinning, caught asleep, in all.
 type Caught = (u64, u64, u64);
 
-/// One case: the consumer's histogram, its CPU share, and for iceoryx2 cases where it caught them.
+/// Runs one case — spawn the receiver, produce, collect — and returns the consumer's histogram,
+/// its CPU share, and for iceoryx2 cases where it caught the samples.
 fn measure(
     exe: &std::path::Path,
     args: &Args,

@@ -384,8 +384,9 @@ fn wait_any_wakes_on_whichever_subscriber_gets_a_sample() {
 
 /// Each wait strategy says where it caught its samples — after sleeping on the event, while
 /// busy-polling, or in predict's spin window once two samples have given it the period. Samples
-/// come every 40 ms from a publisher on another thread; predict's ± 15 ms window is wide enough
-/// that timer jitter leaves most of them inside it (the first two always come by the event).
+/// come every 40 ms from a publisher on another thread; predict's ± 8 ms window is wide enough
+/// that timer jitter leaves most of them inside it (the first two never come in it: until two
+/// samples have given the period, predict waits on the event).
 #[test]
 fn each_wait_strategy_counts_where_it_caught_its_samples() {
     const N: u64 = 12;
@@ -394,7 +395,7 @@ fn each_wait_strategy_counts_where_it_caught_its_samples() {
         WaitStrategy::Event,
         WaitStrategy::BusyPoll,
         WaitStrategy::Predict {
-            margin: Duration::from_millis(15),
+            margin: Duration::from_millis(8),
         },
     ] {
         let ns = Namespace::unique("wait");
@@ -450,7 +451,7 @@ fn each_wait_strategy_counts_where_it_caught_its_samples() {
             }
             WaitStrategy::Predict { .. } => {
                 assert!(
-                    s.caught_sleeping >= 2,
+                    s.caught_spinning <= N - 2,
                     "{s:?}: the first two come by the event"
                 );
                 assert!(

@@ -43,6 +43,13 @@ pub struct SubscriberStats {
     pub caught_sleeping: u64,
 }
 
+/// How one wait of [`Subscriber::wait_next`] was spent (for [`SubscriberStats`]).
+#[derive(Clone, Copy)]
+enum Waited {
+    Spinning,
+    Sleeping,
+}
+
 /// A received sample, read in place from shared memory. Holding it holds one of the subscriber's
 /// two borrow slots; drop it before reading the next-but-one.
 pub struct Received<H: WireHeader> {
@@ -232,14 +239,14 @@ impl<H: WireHeader> Subscriber<H> {
     /// Waits up to `timeout` for the next sample. Returns `Ok(None)` on timeout or shutdown request.
     pub fn wait_next(&mut self, timeout: Duration) -> Result<Option<Received<H>>> {
         let deadline = Instant::now() + timeout;
-        // How the last wait of this call ended: (spun, slept).
-        let mut last = (false, false);
+        // How this call's last wait was spent (none yet: the sample was there at once).
+        let mut last = None;
         loop {
             if let Some(r) = self.try_next()? {
                 match last {
-                    (true, _) => self.stats.caught_spinning += 1,
-                    (_, true) => self.stats.caught_sleeping += 1,
-                    _ => {}
+                    Some(Waited::Spinning) => self.stats.caught_spinning += 1,
+                    Some(Waited::Sleeping) => self.stats.caught_sleeping += 1,
+                    None => {}
                 }
                 let now = Instant::now();
                 if let Some(prev) = self.arrived {
@@ -259,25 +266,25 @@ impl<H: WireHeader> Subscriber<H> {
             }
             let slice = (deadline - now).min(shutdown::POLL_SLICE);
             let due = self.arrived.zip(self.interval).map(|(a, i)| a + i);
-            last = match (self.strategy, due) {
+            last = Some(match (self.strategy, due) {
                 (WaitStrategy::BusyPoll, _) => {
                     self.spin(now + slice);
-                    (true, false)
+                    Waited::Spinning
                 }
                 (WaitStrategy::Predict { margin }, Some(due)) if now + margin < due => {
                     // Asleep until just before the sample is due, or its event if it is early.
                     self.sleep_precise((due - margin - now).min(slice));
-                    (false, true)
+                    Waited::Sleeping
                 }
                 (WaitStrategy::Predict { margin }, Some(due)) if now < due + margin => {
                     self.spin((due + margin).min(now + slice));
-                    (true, false)
+                    Waited::Spinning
                 }
                 _ => {
                     self.sleep(slice)?;
-                    (false, true)
+                    Waited::Sleeping
                 }
-            };
+            });
         }
     }
 
