@@ -109,9 +109,28 @@ impl Task {
         w
     }
 
+    /// How far (m, horizontally) the carried block's centre lies from where the task wants it —
+    /// the red block's centre (stack-blocks) or the pad's (pick-place, handover) — while it is
+    /// released and still at the height of lying on that target (for a pad, 4 mm thin, that is
+    /// also the table beside it); `None` otherwise (held, moving, or not on the red block).
+    /// Stack-blocks succeeds within 1.5 cm; the evaluation reports the closest an episode came,
+    /// which tells a near miss from a block never put down on its target.
+    pub fn placement_offset(self, w: &World) -> Option<f32> {
+        let carried = self.carried_block();
+        if !at_rest(w, carried) {
+            return None;
+        }
+        let p = w.block_pose(carried).translation;
+        // The target's centre, and how far above it the carried block's centre lies on it.
+        let (target, lift) = match self {
+            Task::StackBlocks => (w.block_pose(0).translation, 2.0 * BLOCK_HALF),
+            Task::PickPlace | Task::Handover => (w.pads[0].center, PAD_HALF[2] + BLOCK_HALF),
+        };
+        ((p.z - target.z - lift).abs() < 0.006).then(|| (p.x - target.x).hypot(p.y - target.y))
+    }
+
     /// Whether the task is done in `world`.
     pub fn success(self, w: &World) -> bool {
-        let at_rest = |b: usize| w.holder(b).is_none() && w.block_speed(b) < 0.05;
         let on_pad = |b: usize, pad: usize| {
             let p = w.block_pose(b).translation;
             let c = w.pads[pad].center;
@@ -119,21 +138,23 @@ impl Task {
             (p.x - c.x).abs() <= PAD_HALF[0] - 0.01
                 && (p.y - c.y).abs() <= PAD_HALF[1] - 0.01
                 && (p.z - rest_z).abs() < 0.006
-                && at_rest(b)
+                && at_rest(w, b)
         };
         match self {
             Task::PickPlace => on_pad(0, 0),
             Task::StackBlocks => {
-                let (red, black) = (w.block_pose(0).translation, w.block_pose(1).translation);
-                (black.x - red.x).hypot(black.y - red.y) <= 0.015
-                    && (black.z - red.z - 2.0 * BLOCK_HALF).abs() < 0.006
-                    && (red.z - BLOCK_HALF).abs() < 0.006
-                    && at_rest(1)
-                    && at_rest(0)
+                self.placement_offset(w).is_some_and(|d| d <= 0.015)
+                    && (w.block_pose(0).translation.z - BLOCK_HALF).abs() < 0.006
+                    && at_rest(w, 0)
             }
             Task::Handover => on_pad(0, 0) && w.grasp_history[0] == [Arm::Left, Arm::Right],
         }
     }
+}
+
+/// Released and (nearly) still: a block that lies where it was put.
+fn at_rest(w: &World, block: usize) -> bool {
+    w.holder(block).is_none() && w.block_speed(block) < 0.05
 }
 
 impl std::fmt::Display for Task {
@@ -156,6 +177,43 @@ mod tests {
             assert_ne!(a.block_pose(0), c.block_pose(0));
             assert!(!t.success(&a), "{t} must not start solved");
         }
+    }
+
+    /// A black block set down on the red one, `dx` off its centre, after the blocks settle.
+    fn stacked(dx: f32) -> World {
+        let mut w = World::new();
+        w.add_block(Color::Red, Vec3::new(0.0, 0.2, BLOCK_HALF), 0.0);
+        w.add_block(
+            Color::Black,
+            Vec3::new(dx, 0.2, 3.0 * BLOCK_HALF + 0.001),
+            0.0,
+        );
+        w.settle(1.0);
+        w
+    }
+
+    #[test]
+    fn stacking_succeeds_within_one_and_a_half_centimetres_and_reports_the_offset() {
+        for (dx, solved) in [(0.0, true), (0.01, true), (0.013, true), (0.018, false)] {
+            let w = stacked(dx);
+            let d = Task::StackBlocks
+                .placement_offset(&w)
+                .expect("the black block lies on the red one");
+            assert!((d - dx).abs() < 0.002, "set {dx} m off, measured {d} m");
+            assert_eq!(Task::StackBlocks.success(&w), solved, "{dx} m off");
+        }
+        // On the table beside the red block: no placement on it, no success.
+        let mut w = World::new();
+        w.add_block(Color::Red, Vec3::new(0.0, 0.2, BLOCK_HALF), 0.0);
+        w.add_block(Color::Black, Vec3::new(0.0, 0.3, BLOCK_HALF), 0.0);
+        w.settle(0.5);
+        assert_eq!(Task::StackBlocks.placement_offset(&w), None);
+        assert!(!Task::StackBlocks.success(&w));
+        // A fresh stack-blocks scene: the black block lies on the table.
+        assert_eq!(
+            Task::StackBlocks.placement_offset(&Task::StackBlocks.spawn(3)),
+            None
+        );
     }
 
     #[test]

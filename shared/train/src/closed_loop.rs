@@ -52,6 +52,12 @@ pub struct EpisodeResult {
     /// in stack-blocks a grasp of the red base block does not count), which separates failures to
     /// grasp from failures to place.
     pub first_grasp_step: Option<u32>,
+    /// The closest (m, horizontally) the carried block came to rest to its target's centre, after
+    /// any control step ([`Task::placement_offset`]; `None`: it never lay still on it). In
+    /// stack-blocks it tells a near miss of the 1.5 cm rule from a block never put down on the
+    /// red one; for the pad tasks it also counts the table beside the pad, so it starts at the
+    /// block's distance from the pad.
+    pub closest_placement_m: Option<f32>,
 }
 
 /// The aggregate, LeRobot's `aggregated` (plus the interval).
@@ -173,6 +179,7 @@ fn episode(
     let scale = net.info.model.image_scale;
     let mut inferences = 0u64;
     let mut first_grasp_step = None;
+    let mut closest_placement_m: Option<f32> = None;
     let carried = task.carried_block();
     let success = 'run: loop {
         if env.success() {
@@ -209,6 +216,9 @@ fn episode(
             if first_grasp_step.is_none() && !env.world.grasp_history[carried].is_empty() {
                 first_grasp_step = Some(env.steps);
             }
+            if let Some(d) = task.placement_offset(&env.world) {
+                closest_placement_m = Some(closest_placement_m.map_or(d, |c| c.min(d)));
+            }
             if env.success() {
                 break 'run true;
             }
@@ -237,6 +247,7 @@ fn episode(
         inferences,
         key_frames: online.as_ref().map_or(0, |o| o.key_frames()),
         first_grasp_step,
+        closest_placement_m,
     })
 }
 
