@@ -112,7 +112,8 @@ impl Task {
     /// How far (m, horizontally) the carried block's centre lies from where the task wants it —
     /// the red block's centre (stack-blocks) or the pad's (pick-place, handover) — while it is
     /// released and still at the height of lying on that target (for a pad, 4 mm thin, that is
-    /// also the table beside it); `None` otherwise (held, moving, or not on the red block).
+    /// also the table beside it); `None` otherwise (held, moving, or not at the height of lying
+    /// on its target).
     /// Stack-blocks succeeds within 1.5 cm; the evaluation reports the closest an episode came,
     /// which tells a near miss from a block never put down on its target.
     pub fn placement_offset(self, w: &World) -> Option<f32> {
