@@ -29,6 +29,11 @@ pub struct RunFlags {
     /// Continue from the run directory's checkpoint (same config and episodes), bit for bit.
     #[arg(long)]
     resume: bool,
+    /// With --resume: the config may lengthen `optim.steps` (and differ in nothing else), so the
+    /// run — a finished one too — trains on; from the checkpoint the cosine schedule follows the
+    /// new length (a warm restart), recorded in checkpoint.json and the weights' .json.
+    #[arg(long, requires = "resume")]
+    extend: bool,
     /// Stop after this update (with a checkpoint), before the config's step count.
     #[arg(long)]
     stop_after: Option<u64>,
@@ -48,6 +53,7 @@ impl RunFlags {
     fn options(&self) -> RunOptions {
         RunOptions {
             resume: self.resume,
+            extend: self.extend,
             stop_after: self.stop_after,
         }
     }

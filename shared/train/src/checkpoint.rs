@@ -40,6 +40,19 @@ pub struct Sidecar {
     pub ema_updates: u64,
     pub tensor_bytes: u64,
     pub tensor_crc32: String,
+    /// Each time `--extend` lengthened the schedule (absent in runs that never did).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub extensions: Vec<Extension>,
+}
+
+/// One lengthening of a run's cosine schedule (`--resume --extend`): from the checkpoint at
+/// `at_step`, the learning rate follows a schedule of `to_steps` instead of `from_steps`.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Extension {
+    pub at_step: u64,
+    pub from_steps: u64,
+    pub to_steps: u64,
 }
 
 /// The code version compiled in.

@@ -79,6 +79,11 @@ impl Default for LogConfig {
 pub struct RunOptions {
     /// Continue from the run directory's checkpoint.
     pub resume: bool,
+    /// With `resume`: the config may lengthen `optim.steps` (its only difference from the
+    /// checkpoint's), so a run — a finished one too — trains on; from the checkpoint's step the
+    /// cosine follows the new length (a warm restart at that schedule's learning rate), and the
+    /// sidecar records the [`checkpoint::Extension`]. With an unchanged config, a plain resume.
+    pub extend: bool,
     /// Stop (with a checkpoint) after this update, before `optim.steps` (tests, time-boxed runs).
     pub stop_after: Option<u64>,
 }
@@ -193,6 +198,9 @@ pub struct Provenance {
     pub data_hash: String,
     pub code_version: String,
     pub config: String,
+    /// The schedule's lengthenings (`--extend`), if any.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub extensions: Vec<checkpoint::Extension>,
 }
 
 impl Provenance {
@@ -206,6 +214,7 @@ impl Provenance {
             data_hash: side.data_hash.clone(),
             code_version: side.code_version.clone(),
             config: side.config.clone(),
+            extensions: side.extensions.clone(),
         }
     }
 }
@@ -242,13 +251,37 @@ pub trait Task {
     fn describe(&self, weights: &Path, side: &Sidecar) -> Result<()>;
 }
 
+/// `optim.steps` of the checkpoint's config and of `new`, when `new` differs from it in nothing
+/// else; `None` when anything else differs (or a config does not parse).
+fn steps_change(old: &str, new: &str) -> Option<(u64, u64)> {
+    let strip = |text: &str| -> Option<(toml::Table, u64)> {
+        let mut t: toml::Table = text.parse().ok()?;
+        let optim = t.get_mut("optim")?.as_table_mut()?;
+        let steps = optim.remove("steps")?.as_integer()?;
+        Some((t, u64::try_from(steps).ok()?))
+    };
+    let ((a, from), (b, to)) = (strip(old)?, strip(new)?);
+    (a == b).then_some((from, to))
+}
+
 fn mismatch(ckpt: &Path, old: &Sidecar, config: &str, data_hash: &str) -> Error {
     let same = old.config == config;
+    let hint = match steps_change(&old.config, config) {
+        Some((from, to)) if to > from && old.data_hash == data_hash => format!(
+            "; only optim.steps differs ({from} → {to}): pass --extend with --resume to lengthen \
+             the schedule"
+        ),
+        Some((from, to)) if to < from => format!(
+            "; only optim.steps differs, and {to} would shorten the checkpoint's {from}, which \
+             --extend refuses"
+        ),
+        _ => String::new(),
+    };
     Error::Checkpoint {
         path: ckpt.join(checkpoint::SIDECAR),
         why: format!(
             "was made with {} (data {}); this run has {} (data {data_hash}) — resume with the same \
-             config and episodes, or start a new --out",
+             config and episodes, or start a new --out{hint}",
             if same {
                 "this config"
             } else {
@@ -289,18 +322,33 @@ pub fn train(
         ema_updates: 0,
         tensor_bytes: 0,
         tensor_crc32: String::new(),
+        extensions: Vec::new(),
     };
     if opts.resume {
         let loaded = checkpoint::load(&ckpt, spec.job)?;
         let old = &loaded.sidecar;
-        if old.config != spec.config_text || old.data_hash != spec.data_hash {
+        let extension = match steps_change(&old.config, &spec.config_text) {
+            Some((from, to)) if opts.extend && to > from && old.config != spec.config_text => {
+                Some(checkpoint::Extension {
+                    at_step: old.step,
+                    from_steps: from,
+                    to_steps: to,
+                })
+            }
+            _ => None,
+        };
+        if (old.config != spec.config_text && extension.is_none())
+            || old.data_hash != spec.data_hash
+        {
             return Err(mismatch(&ckpt, old, &spec.config_text, &spec.data_hash));
         }
         checkpoint::restore(&loaded, &mut opt, &mut ema)?;
         side = Sidecar {
             code_version: side.code_version,
+            config: spec.config_text.clone(),
             ..loaded.sidecar.clone()
         };
+        side.extensions.extend(extension);
     } else if ckpt.join(checkpoint::SIDECAR).exists() {
         return Err(Error::Checkpoint {
             path: ckpt,

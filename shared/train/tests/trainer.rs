@@ -1,5 +1,5 @@
 //! The trainer end to end on a tiny VGGT and one small recorded episode: the loss falls on a fixed
-//! frame, a resumed run is bit-identical to an uninterrupted one, and bad checkpoints are refused
+//! frame, a resumed run is bit-identical to an uninterrupted one, `--extend` lengthens a finished run's schedule and nothing else, and bad checkpoints are refused
 //! without touching anything.
 
 mod common;
@@ -112,6 +112,98 @@ fn resume_is_bit_identical() {
             .collect()
     };
     assert_eq!(rows(a.path()), rows(b.path()));
+}
+
+/// The learning rate column of a run's training rows, by step.
+fn train_lrs(dir: &Path) -> Vec<(u64, f64)> {
+    std::fs::read_to_string(dir.join("metrics.csv"))
+        .unwrap()
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').collect::<Vec<_>>())
+        .filter(|f| f[1] == "train")
+        .map(|f| (f[0].parse().unwrap(), f[3].parse().unwrap()))
+        .collect()
+}
+
+#[test]
+fn extend_lengthens_a_finished_run_and_nothing_else() {
+    let dir = tempfile::tempdir().unwrap();
+    teacher::train(&job(4, 1), dir.path(), &RunOptions::default(), &mut |_| {}).unwrap();
+    let extend = RunOptions {
+        resume: true,
+        extend: true,
+        ..Default::default()
+    };
+    let resume = RunOptions {
+        resume: true,
+        ..Default::default()
+    };
+    let err = |j: &VggtJob, o: &RunOptions| {
+        teacher::train(j, dir.path(), o, &mut |_| {})
+            .expect_err("refused")
+            .to_string()
+    };
+    // A plain resume with a longer schedule is refused, and says how to lengthen it.
+    let e = err(&job(8, 1), &resume);
+    assert!(
+        e.contains("another config") && e.contains("--extend"),
+        "{e}"
+    );
+    // --extend shortens nothing, and changes nothing but the length.
+    let e = err(&job(3, 1), &extend);
+    assert!(e.contains("shorten"), "{e}");
+    let mut other = job(8, 1);
+    other.optim.peak_lr = 1e-4;
+    let e = err(&other, &extend);
+    assert!(
+        e.contains("another config") && !e.contains("--extend"),
+        "{e}"
+    );
+
+    let s = teacher::train(&job(8, 1), dir.path(), &extend, &mut |_| {}).unwrap();
+    assert_eq!(s.step, 8);
+    let side: checkpoint::Sidecar = serde_json::from_str(
+        &std::fs::read_to_string(dir.path().join("checkpoint").join(checkpoint::SIDECAR)).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(
+        side.extensions,
+        [checkpoint::Extension {
+            at_step: 4,
+            from_steps: 4,
+            to_steps: 8
+        }]
+    );
+    assert!(side.config.contains("steps = 8"), "{}", side.config);
+    let weights_json = std::fs::read_to_string(dir.path().join("teacher.json")).unwrap();
+    assert!(weights_json.contains("\"to_steps\": 8"), "{weights_json}");
+    // Rows up to the extension follow the 4-step cosine (it reached 0 at step 4), the rows after
+    // it the 8-step one.
+    let cos = |total: u64, step: u64| {
+        r3dp_train::optim::Cosine {
+            peak_lr: 3e-3,
+            warmup: 2,
+            total,
+        }
+        .lr(step)
+    };
+    let lrs = train_lrs(dir.path());
+    assert_eq!(lrs.iter().map(|r| r.0).collect::<Vec<_>>(), [2, 4, 6, 8]);
+    for (step, lr) in lrs {
+        let want = cos(if step <= 4 { 4 } else { 8 }, step - 1);
+        assert!(
+            (lr - want).abs() < 1e-12,
+            "step {step}: lr {lr}, want {want}"
+        );
+    }
+    assert!(
+        cos(8, 5) > cos(4, 4),
+        "the extension restarts above where the 4-step schedule ended"
+    );
+    // Resuming the extended run again (same command after an interruption) is a plain resume.
+    let s = teacher::train(&job(8, 1), dir.path(), &extend, &mut |_| {}).unwrap();
+    assert_eq!(s.step, 8);
 }
 
 #[test]
