@@ -1,6 +1,6 @@
 //! The trainer end to end on a tiny VGGT and one small recorded episode: the loss falls on a fixed
-//! frame, a resumed run is bit-identical to an uninterrupted one, `--extend` lengthens a finished run's schedule and nothing else, and bad checkpoints are refused
-//! without touching anything.
+//! frame, a resumed run is bit-identical to an uninterrupted one, `--extend` lengthens a finished
+//! run's schedule and nothing else, and bad checkpoints are refused without touching anything.
 
 mod common;
 
