@@ -31,7 +31,8 @@ pub struct RunFlags {
     resume: bool,
     /// With --resume: the config may lengthen `optim.steps` (and differ in nothing else), so the
     /// run — a finished one too — trains on; from the checkpoint the cosine schedule follows the
-    /// new length (a warm restart), recorded in checkpoint.json and the weights' .json.
+    /// new length (the rate jumps to the new cosine's), recorded in checkpoint.json and in the
+    /// weights' .json.
     #[arg(long, requires = "resume")]
     extend: bool,
     /// Stop after this update (with a checkpoint), before the config's step count.

@@ -81,8 +81,8 @@ pub struct RunOptions {
     pub resume: bool,
     /// With `resume`: the config may lengthen `optim.steps` (its only difference from the
     /// checkpoint's), so a run — a finished one too — trains on; from the checkpoint's step the
-    /// cosine follows the new length (a warm restart at that schedule's learning rate), and the
-    /// sidecar records the [`checkpoint::Extension`]. With an unchanged config, a plain resume.
+    /// cosine follows the new length (the rate jumps to that schedule's), and the sidecar records
+    /// the [`checkpoint::Extension`]. With an unchanged config, a plain resume.
     pub extend: bool,
     /// Stop (with a checkpoint) after this update, before `optim.steps` (tests, time-boxed runs).
     pub stop_after: Option<u64>,
@@ -264,35 +264,35 @@ fn steps_change(old: &str, new: &str) -> Option<(u64, u64)> {
     (a == b).then_some((from, to))
 }
 
-fn mismatch(ckpt: &Path, old: &Sidecar, config: &str, data_hash: &str) -> Error {
-    let same = old.config == config;
+/// The refusal of a resume whose config or episodes differ from the checkpoint's; `extending`: the
+/// config differs only by a lengthening `--extend` accepted, so only the episodes block it.
+fn mismatch(ckpt: &Path, old: &Sidecar, config: &str, data_hash: &str, extending: bool) -> Error {
+    let same_data = old.data_hash == data_hash;
     let hint = match steps_change(&old.config, config) {
-        Some((from, to)) if to > from && old.data_hash == data_hash => format!(
+        _ if extending => String::new(),
+        Some((from, to)) if to > from && same_data => format!(
             "; only optim.steps differs ({from} → {to}): pass --extend with --resume to lengthen \
              the schedule"
         ),
-        Some((from, to)) if to < from => format!(
+        Some((from, to)) if to < from && same_data => format!(
             "; only optim.steps differs, and {to} would shorten the checkpoint's {from}, which \
              --extend refuses"
         ),
         _ => String::new(),
     };
+    let (made, has) = if extending {
+        ("this config's shorter schedule", "it lengthened (--extend)")
+    } else if old.config == config {
+        ("this config", "the same config")
+    } else {
+        ("another config", "a different config")
+    };
     Error::Checkpoint {
         path: ckpt.join(checkpoint::SIDECAR),
         why: format!(
-            "was made with {} (data {}); this run has {} (data {data_hash}) — resume with the same \
-             config and episodes, or start a new --out{hint}",
-            if same {
-                "this config"
-            } else {
-                "another config"
-            },
+            "was made with {made} (data {}); this run has {has} (data {data_hash}) — resume with \
+             the same config and episodes, or start a new --out{hint}",
             old.data_hash,
-            if same {
-                "the same config"
-            } else {
-                "a different config"
-            },
         ),
     }
 }
@@ -328,19 +328,35 @@ pub fn train(
         let loaded = checkpoint::load(&ckpt, spec.job)?;
         let old = &loaded.sidecar;
         let extension = match steps_change(&old.config, &spec.config_text) {
-            Some((from, to)) if opts.extend && to > from && old.config != spec.config_text => {
-                Some(checkpoint::Extension {
-                    at_step: old.step,
-                    from_steps: from,
-                    to_steps: to,
-                })
-            }
+            Some((from, to)) if opts.extend && to > from => Some(checkpoint::Extension {
+                at_step: old.step,
+                from_steps: from,
+                to_steps: to,
+            }),
             _ => None,
         };
         if (old.config != spec.config_text && extension.is_none())
             || old.data_hash != spec.data_hash
         {
-            return Err(mismatch(&ckpt, old, &spec.config_text, &spec.data_hash));
+            return Err(mismatch(
+                &ckpt,
+                old,
+                &spec.config_text,
+                &spec.data_hash,
+                extension.is_some(),
+            ));
+        }
+        if let (Some(_), Some(stop)) = (&extension, opts.stop_after)
+            && stop <= old.step
+        {
+            return Err(Error::Checkpoint {
+                path: ckpt.join(checkpoint::SIDECAR),
+                why: format!(
+                    "is at step {}: --stop-after {stop} would train nothing, so the schedule is \
+                     not lengthened (nothing was written)",
+                    old.step
+                ),
+            });
         }
         checkpoint::restore(&loaded, &mut opt, &mut ema)?;
         side = Sidecar {

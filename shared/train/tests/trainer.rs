@@ -161,6 +161,26 @@ fn extend_lengthens_a_finished_run_and_nothing_else() {
         "{e}"
     );
 
+    // Interrupted after the extension (--stop-after 6), then the same command again: one
+    // extension recorded, not two.
+    let part = RunOptions {
+        stop_after: Some(6),
+        ..extend.clone()
+    };
+    let e = err(
+        &job(8, 1),
+        &RunOptions {
+            stop_after: Some(4),
+            ..extend.clone()
+        },
+    );
+    assert!(e.contains("would train nothing"), "{e}");
+    assert_eq!(
+        teacher::train(&job(8, 1), dir.path(), &part, &mut |_| {})
+            .unwrap()
+            .step,
+        6
+    );
     let s = teacher::train(&job(8, 1), dir.path(), &extend, &mut |_| {}).unwrap();
     assert_eq!(s.step, 8);
     let side: checkpoint::Sidecar = serde_json::from_str(
@@ -179,7 +199,8 @@ fn extend_lengthens_a_finished_run_and_nothing_else() {
     let weights_json = std::fs::read_to_string(dir.path().join("teacher.json")).unwrap();
     assert!(weights_json.contains("\"to_steps\": 8"), "{weights_json}");
     // Rows up to the extension follow the 4-step cosine (it reached 0 at step 4), the rows after
-    // it the 8-step one.
+    // it the 8-step one. (Past its end the 4-step formula comes back up, and at step 6 it happens
+    // to equal the 8-step rate; at step 8 it does not, so that row tells the schedules apart.)
     let cos = |total: u64, step: u64| {
         r3dp_train::optim::Cosine {
             peak_lr: 3e-3,
@@ -190,20 +211,14 @@ fn extend_lengthens_a_finished_run_and_nothing_else() {
     };
     let lrs = train_lrs(dir.path());
     assert_eq!(lrs.iter().map(|r| r.0).collect::<Vec<_>>(), [2, 4, 6, 8]);
-    for (step, lr) in lrs {
+    for &(step, lr) in &lrs {
         let want = cos(if step <= 4 { 4 } else { 8 }, step - 1);
         assert!(
             (lr - want).abs() < 1e-12,
             "step {step}: lr {lr}, want {want}"
         );
     }
-    assert!(
-        cos(8, 5) > cos(4, 4),
-        "the extension restarts above where the 4-step schedule ended"
-    );
-    // Resuming the extended run again (same command after an interruption) is a plain resume.
-    let s = teacher::train(&job(8, 1), dir.path(), &extend, &mut |_| {}).unwrap();
-    assert_eq!(s.step, 8);
+    assert!((lrs[3].1 - cos(4, 7)).abs() > 1e-4, "{lrs:?}");
 }
 
 #[test]
