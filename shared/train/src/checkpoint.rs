@@ -31,7 +31,8 @@ pub struct Sidecar {
     pub data_hash: String,
     /// `git describe` of the build.
     pub code_version: String,
-    /// The job config, as TOML, exactly as the run used it.
+    /// The job config, as TOML, exactly as the run uses it now (an `--extend` replaces it; the
+    /// earlier schedule lengths are in `extensions`).
     pub config: String,
     /// Wall time spent training so far, s (across resumes).
     pub train_seconds: f64,

@@ -74,7 +74,8 @@ impl Default for LogConfig {
     }
 }
 
-/// Options of one invocation (not part of the job: they do not change the result).
+/// Options of one invocation (not part of the job: resuming and stopping do not change the result;
+/// where an `extend` happens shapes the schedule, and is recorded).
 #[derive(Debug, Clone, Default)]
 pub struct RunOptions {
     /// Continue from the run directory's checkpoint.
@@ -291,8 +292,13 @@ fn mismatch(ckpt: &Path, old: &Sidecar, config: &str, data_hash: &str, extending
         path: ckpt.join(checkpoint::SIDECAR),
         why: format!(
             "was made with {made} (data {}); this run has {has} (data {data_hash}) — resume with \
-             the same config and episodes, or start a new --out{hint}",
+             the same {}, or start a new --out{hint}",
             old.data_hash,
+            if extending {
+                "episodes"
+            } else {
+                "config and episodes"
+            },
         ),
     }
 }
@@ -364,7 +370,9 @@ pub fn train(
             config: spec.config_text.clone(),
             ..loaded.sidecar.clone()
         };
-        side.extensions.extend(extension);
+        if let Some(e) = extension {
+            side.extensions.push(e);
+        }
     } else if ckpt.join(checkpoint::SIDECAR).exists() {
         return Err(Error::Checkpoint {
             path: ckpt,

@@ -12,6 +12,11 @@ use std::path::{Path, PathBuf};
 
 /// A tiny job over the test episodes; seed 2 is the validation split (seed % 2 == 0).
 fn job(steps: u64, stride: usize) -> VggtJob {
+    job_in(episodes(), steps, stride)
+}
+
+/// [`job`] over the episodes in `data`.
+fn job_in(data: &Path, steps: u64, stride: usize) -> VggtJob {
     let text = format!(
         r#"
 job = "vggt"
@@ -34,7 +39,7 @@ validate_every = 4
 validation_frames = 2
 checkpoint_every = 3
 "#,
-        episodes().display()
+        data.display()
     );
     VggtJob::parse(Path::new("test.toml"), &text).unwrap()
 }
@@ -129,7 +134,14 @@ fn train_lrs(dir: &Path) -> Vec<(u64, f64)> {
 #[test]
 fn extend_lengthens_a_finished_run_and_nothing_else() {
     let dir = tempfile::tempdir().unwrap();
-    teacher::train(&job(4, 1), dir.path(), &RunOptions::default(), &mut |_| {}).unwrap();
+    // Its own copy of the episodes, so that one can be renamed (other data, the same config).
+    let data = tempfile::tempdir().unwrap();
+    for e in std::fs::read_dir(episodes()).unwrap() {
+        let p = e.unwrap().path();
+        std::fs::copy(&p, data.path().join(p.file_name().unwrap())).unwrap();
+    }
+    let job = |steps| job_in(data.path(), steps, 1);
+    teacher::train(&job(4), dir.path(), &RunOptions::default(), &mut |_| {}).unwrap();
     let extend = RunOptions {
         resume: true,
         extend: true,
@@ -145,21 +157,33 @@ fn extend_lengthens_a_finished_run_and_nothing_else() {
             .to_string()
     };
     // A plain resume with a longer schedule is refused, and says how to lengthen it.
-    let e = err(&job(8, 1), &resume);
+    let e = err(&job(8), &resume);
     assert!(
         e.contains("another config") && e.contains("--extend"),
         "{e}"
     );
     // --extend shortens nothing, and changes nothing but the length.
-    let e = err(&job(3, 1), &extend);
+    let e = err(&job(3), &extend);
     assert!(e.contains("shorten"), "{e}");
-    let mut other = job(8, 1);
+    let mut other = job(8);
     other.optim.peak_lr = 1e-4;
     let e = err(&other, &extend);
     assert!(
         e.contains("another config") && !e.contains("--extend"),
         "{e}"
     );
+    // A lengthening over other episodes is refused for the episodes.
+    let (one, renamed) = (
+        data.path().join("pick-place-0001.mcap"),
+        data.path().join("pick-place-0003.mcap"),
+    );
+    std::fs::rename(&one, &renamed).unwrap();
+    let e = err(&job(8), &extend);
+    assert!(
+        e.contains("lengthened (--extend)") && e.contains("the same episodes"),
+        "{e}"
+    );
+    std::fs::rename(&renamed, &one).unwrap();
 
     // Interrupted after the extension (--stop-after 6), then the same command again: one
     // extension recorded, not two.
@@ -168,7 +192,7 @@ fn extend_lengthens_a_finished_run_and_nothing_else() {
         ..extend.clone()
     };
     let e = err(
-        &job(8, 1),
+        &job(8),
         &RunOptions {
             stop_after: Some(4),
             ..extend.clone()
@@ -176,12 +200,12 @@ fn extend_lengthens_a_finished_run_and_nothing_else() {
     );
     assert!(e.contains("would train nothing"), "{e}");
     assert_eq!(
-        teacher::train(&job(8, 1), dir.path(), &part, &mut |_| {})
+        teacher::train(&job(8), dir.path(), &part, &mut |_| {})
             .unwrap()
             .step,
         6
     );
-    let s = teacher::train(&job(8, 1), dir.path(), &extend, &mut |_| {}).unwrap();
+    let s = teacher::train(&job(8), dir.path(), &extend, &mut |_| {}).unwrap();
     assert_eq!(s.step, 8);
     let side: checkpoint::Sidecar = serde_json::from_str(
         &std::fs::read_to_string(dir.path().join("checkpoint").join(checkpoint::SIDECAR)).unwrap(),
@@ -198,8 +222,8 @@ fn extend_lengthens_a_finished_run_and_nothing_else() {
     assert!(side.config.contains("steps = 8"), "{}", side.config);
     let weights_json = std::fs::read_to_string(dir.path().join("teacher.json")).unwrap();
     assert!(weights_json.contains("\"to_steps\": 8"), "{weights_json}");
-    // Rows up to the extension follow the 4-step cosine (it reached 0 at step 4), the rows after
-    // it the 8-step one. (Past its end the 4-step formula comes back up, and at step 6 it happens
+    // Rows up to the extension follow the 4-step cosine (its schedule ends at step 4), the rows
+    // after it the 8-step one. (Past its end the 4-step formula comes back up, and at step 6 it happens
     // to equal the 8-step rate; at step 8 it does not, so that row tells the schedules apart.)
     let cos = |total: u64, step: u64| {
         r3dp_train::optim::Cosine {
