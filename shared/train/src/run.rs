@@ -265,11 +265,19 @@ fn steps_change(old: &str, new: &str) -> Option<(u64, u64)> {
     (a == b).then_some((from, to))
 }
 
-/// The refusal of a resume whose config or episodes differ from the checkpoint's; `extending`: the
-/// config differs only by a lengthening `--extend` accepted, so only the episodes block it.
-fn mismatch(ckpt: &Path, old: &Sidecar, config: &str, data_hash: &str, extending: bool) -> Error {
+/// The refusal of a resume whose config or episodes differ from the checkpoint's; `change`: what
+/// [`steps_change`] found; `extending`: the config differs only by a lengthening `--extend`
+/// accepted, so only the episodes block it.
+fn mismatch(
+    ckpt: &Path,
+    old: &Sidecar,
+    change: Option<(u64, u64)>,
+    config_same: bool,
+    data_hash: &str,
+    extending: bool,
+) -> Error {
     let same_data = old.data_hash == data_hash;
-    let hint = match steps_change(&old.config, config) {
+    let hint = match change {
         _ if extending => String::new(),
         Some((from, to)) if to > from && same_data => format!(
             "; only optim.steps differs ({from} → {to}): pass --extend with --resume to lengthen \
@@ -281,24 +289,27 @@ fn mismatch(ckpt: &Path, old: &Sidecar, config: &str, data_hash: &str, extending
         ),
         _ => String::new(),
     };
-    let (made, has) = if extending {
-        ("this config's shorter schedule", "it lengthened (--extend)")
-    } else if old.config == config {
-        ("this config", "the same config")
+    let (made, has, same) = if extending {
+        (
+            "this config's shorter schedule",
+            "it lengthened (--extend)",
+            "episodes",
+        )
+    } else if config_same {
+        ("this config", "the same config", "config and episodes")
     } else {
-        ("another config", "a different config")
+        (
+            "another config",
+            "a different config",
+            "config and episodes",
+        )
     };
     Error::Checkpoint {
         path: ckpt.join(checkpoint::SIDECAR),
         why: format!(
             "was made with {made} (data {}); this run has {has} (data {data_hash}) — resume with \
-             the same {}, or start a new --out{hint}",
+             the same {same}, or start a new --out{hint}",
             old.data_hash,
-            if extending {
-                "episodes"
-            } else {
-                "config and episodes"
-            },
         ),
     }
 }
@@ -333,7 +344,8 @@ pub fn train(
     if opts.resume {
         let loaded = checkpoint::load(&ckpt, spec.job)?;
         let old = &loaded.sidecar;
-        let extension = match steps_change(&old.config, &spec.config_text) {
+        let change = steps_change(&old.config, &spec.config_text);
+        let extension = match change {
             Some((from, to)) if opts.extend && to > from => Some(checkpoint::Extension {
                 at_step: old.step,
                 from_steps: from,
@@ -341,13 +353,13 @@ pub fn train(
             }),
             _ => None,
         };
-        if (old.config != spec.config_text && extension.is_none())
-            || old.data_hash != spec.data_hash
-        {
+        let config_same = old.config == spec.config_text;
+        if (!config_same && extension.is_none()) || old.data_hash != spec.data_hash {
             return Err(mismatch(
                 &ckpt,
                 old,
-                &spec.config_text,
+                change,
+                config_same,
                 &spec.data_hash,
                 extension.is_some(),
             ));

@@ -53,25 +53,38 @@ fn tensors(path: &Path) -> HashMap<String, Vec<u8>> {
         .collect()
 }
 
+/// A run's training rows in metrics.csv: (step, loss, lr).
+fn train_rows(dir: &Path) -> Vec<(u64, f64, f64)> {
+    std::fs::read_to_string(dir.join("metrics.csv"))
+        .unwrap()
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').collect::<Vec<_>>())
+        .filter(|f| f[1] == "train")
+        .map(|f| {
+            (
+                f[0].parse().unwrap(),
+                f[2].parse().unwrap(),
+                f[3].parse().unwrap(),
+            )
+        })
+        .collect()
+}
+
 #[test]
 fn loss_falls_on_a_fixed_frame() {
     // Stride 1000: the first frame of the one training episode, seen every step.
     let dir = tempfile::tempdir().unwrap();
     let j = job(60, 1000);
     teacher::train(&j, dir.path(), &RunOptions::default(), &mut |_| {}).unwrap();
-    let csv = std::fs::read_to_string(dir.path().join("metrics.csv")).unwrap();
-    let train: Vec<f64> = csv
-        .lines()
-        .skip(1)
-        .filter(|l| l.split(',').nth(1) == Some("train"))
-        .map(|l| l.split(',').nth(2).unwrap().parse().unwrap())
-        .collect();
+    let train: Vec<f64> = train_rows(dir.path()).iter().map(|r| r.1).collect();
     let (first, last) = (train[0], *train.last().unwrap());
     assert!(
         last < 0.5 * first,
         "overfitting one frame: loss {first} → {last} (expected at least halved)"
     );
     assert!(dir.path().join("loss.svg").exists());
+    let csv = std::fs::read_to_string(dir.path().join("metrics.csv")).unwrap();
     assert!(csv.contains(",val,"), "validation rows are logged");
 }
 
@@ -117,18 +130,6 @@ fn resume_is_bit_identical() {
             .collect()
     };
     assert_eq!(rows(a.path()), rows(b.path()));
-}
-
-/// The learning rate column of a run's training rows, by step.
-fn train_lrs(dir: &Path) -> Vec<(u64, f64)> {
-    std::fs::read_to_string(dir.join("metrics.csv"))
-        .unwrap()
-        .lines()
-        .skip(1)
-        .map(|l| l.split(',').collect::<Vec<_>>())
-        .filter(|f| f[1] == "train")
-        .map(|f| (f[0].parse().unwrap(), f[3].parse().unwrap()))
-        .collect()
 }
 
 #[test]
@@ -233,7 +234,7 @@ fn extend_lengthens_a_finished_run_and_nothing_else() {
         }
         .lr(step)
     };
-    let lrs = train_lrs(dir.path());
+    let lrs: Vec<(u64, f64)> = train_rows(dir.path()).iter().map(|r| (r.0, r.2)).collect();
     assert_eq!(lrs.iter().map(|r| r.0).collect::<Vec<_>>(), [2, 4, 6, 8]);
     for &(step, lr) in &lrs {
         let want = cos(if step <= 4 { 4 } else { 8 }, step - 1);
