@@ -183,14 +183,9 @@ pub fn run(a: RunArgs) -> Result<()> {
     tensors.insert("dino_patch_tokens".into(), out.tokens.dino_patch_tokens);
     tensors.insert("depth".into(), out.depth.clone());
     tensors.insert("depth_conf".into(), out.depth_conf);
-    // Atomic: write beside the target, then rename.
-    let tmp = a.out.with_extension(format!("tmp-{}", std::process::id()));
-    if let Some(dir) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    }
-    candle_core::safetensors::save(&tensors, &tmp)
-        .with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, &a.out).with_context(|| format!("renaming to {}", a.out.display()))?;
+    // Atomic (beside the target, then a rename) and readable by all, as the trainer's files.
+    r3dp_train::save_tensors_atomic(&tensors, &a.out)
+        .with_context(|| format!("writing {}", a.out.display()))?;
     println!("wrote {} ({} tensors)", a.out.display(), tensors.len());
     if let Some(dir) = &a.png {
         let (s, h, w) = out.depth.dims3()?;

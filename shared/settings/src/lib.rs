@@ -456,6 +456,18 @@ impl Pipeline {
                 ),
             ));
         }
+        // Receding execution replans every period, so a chunk length there would be a silent no-op.
+        // 8 (the default) is allowed: serde cannot tell it from an unset key.
+        if self.execution == Execution::Receding && self.n_action_steps != 8 {
+            return Err(bad(
+                "pipeline.n_action_steps",
+                format!(
+                    "{}: applies to execution = \"chunk\" only; with execution = \"receding\" \
+                     every period replans (set execution = \"chunk\" or remove this key)",
+                    self.n_action_steps
+                ),
+            ));
+        }
         if !(0.0..=MAX_SECONDS).contains(&self.duration) {
             return Err(bad(
                 "pipeline.duration",
@@ -812,6 +824,16 @@ mod tests {
             };
             assert_eq!(q.validate().unwrap_err().key, "pipeline.n_action_steps");
         }
+        // Steps per chunk mean nothing when every period replans: refused, not ignored.
+        let receding = |steps: &str| {
+            Pipeline::from_toml(&format!("[pipeline]\nn_action_steps = {steps}\n"))
+                .unwrap()
+                .validate()
+        };
+        let e = receding("4").unwrap_err();
+        assert_eq!(e.key, "pipeline.n_action_steps");
+        assert!(e.message.contains("execution = \"chunk\""), "{e}");
+        receding("8").unwrap();
         assert!(Pipeline::from_toml("[pipeline]\nexecution = \"replan\"\n").is_err());
         let q = Pipeline {
             execution: Execution::Chunk,
@@ -857,7 +879,10 @@ mod tests {
                 ..Overrides::default()
             };
             assert_eq!(o.keys(), ["pipeline.n_action_steps"]);
-            let mut q = Pipeline::default();
+            let mut q = Pipeline {
+                execution: Execution::Chunk,
+                ..Pipeline::default()
+            };
             match q.apply(&o) {
                 Ok(()) => assert!(ok && q.n_action_steps == steps, "{steps}"),
                 Err(e) => assert!(!ok && e.key == "pipeline.n_action_steps", "{steps}: {e}"),

@@ -80,10 +80,8 @@ pub fn save(dir: &Path, sidecar: &Sidecar, opt: &AdamW, ema: &Ema) -> Result<()>
     }
     tensors.extend(opt.state());
     let path = dir.join(TENSORS);
-    let tmp = dir.join(format!("{TENSORS}.partial"));
-    candle_core::safetensors::save(&tensors, &tmp)?;
-    let bytes = std::fs::read(&tmp).map_err(io_err(&tmp))?;
-    std::fs::rename(&tmp, &path).map_err(io_err(&path))?;
+    crate::save_tensors_atomic(&tensors, &path)?;
+    let bytes = std::fs::read(&path).map_err(io_err(&path))?;
     let side = Sidecar {
         tensor_bytes: bytes.len() as u64,
         tensor_crc32: format!("{:08x}", crc32fast::hash(&bytes)),

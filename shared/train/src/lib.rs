@@ -102,12 +102,26 @@ pub fn save_tensors_atomic(
     let tmp = PathBuf::from(tmp);
     let saved = candle_core::safetensors::save(tensors, &tmp)
         .map_err(Into::into)
+        .and_then(|()| shareable(&tmp))
         .and_then(|()| std::fs::rename(&tmp, path).map_err(io_err(path)));
     // A full disk leaves no half-written `.partial` behind.
     if saved.is_err() {
         let _ = std::fs::remove_file(&tmp);
     }
     saved
+}
+
+/// Makes `path` readable by everyone (0644), as any other file the trainer writes. safetensors
+/// 0.8 writes through a `tempfile`, whose files are 0600: weights meant to be shipped, copied into
+/// a container or read by another user's service would otherwise be private to their writer.
+fn shareable(path: &std::path::Path) -> Result<()> {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        std::fs::set_permissions(path, std::fs::Permissions::from_mode(0o644))
+            .map_err(io_err(path))?;
+    }
+    Ok(())
 }
 
 /// A ChaCha stream for one purpose of one run: independent of every other stream of the run.

@@ -86,6 +86,16 @@ fn loss_falls_on_a_fixed_frame() {
     assert!(dir.path().join("loss.svg").exists());
     let csv = std::fs::read_to_string(dir.path().join("metrics.csv")).unwrap();
     assert!(csv.contains(",val,"), "validation rows are logged");
+    // Weights are shareable files (safetensors' own writer makes them 0600).
+    #[cfg(unix)]
+    for f in [
+        dir.path().join("teacher.safetensors"),
+        dir.path().join("checkpoint").join(checkpoint::TENSORS),
+    ] {
+        use std::os::unix::fs::PermissionsExt;
+        let mode = std::fs::metadata(&f).unwrap().permissions().mode() & 0o777;
+        assert_eq!(mode, 0o644, "{}: mode {mode:o}", f.display());
+    }
 }
 
 #[test]
