@@ -63,9 +63,10 @@ fn vggt_run_writes_every_layer_depth_and_pngs() {
     assert_eq!(t["patch_start_idx"].to_vec1::<f32>().unwrap(), vec![5.0]);
     assert!(png.join("depth_0.png").exists() && png.join("depth_1.png").exists());
     assert!(
-        !d.read_dir()
-            .unwrap()
-            .any(|e| e.unwrap().file_name().to_string_lossy().contains("tmp")),
+        !d.read_dir().unwrap().any(|e| {
+            let name = e.unwrap().file_name().to_string_lossy().into_owned();
+            name.contains("tmp") || name.ends_with(".partial")
+        }),
         "temporary file left"
     );
     std::fs::remove_dir_all(d).unwrap();

@@ -223,7 +223,8 @@ pub struct Pipeline {
     /// How action chunks are executed: `receding` (replan every period) or `chunk`.
     pub execution: Execution,
     /// Steps of each chunk executed before the next observation (`execution = "chunk"`), 1..=8
-    /// (the chunk's horizon); Diffusion Policy's and the paper's 8.
+    /// (the chunk's horizon); Diffusion Policy's and the paper's 8. Other than 8 with receding
+    /// execution is refused: it would do nothing there.
     pub n_action_steps: u32,
     /// Seed of the random weights and the diffusion noise.
     pub seed: u64,
@@ -463,7 +464,8 @@ impl Pipeline {
                 "pipeline.n_action_steps",
                 format!(
                     "{}: applies to execution = \"chunk\" only; with execution = \"receding\" \
-                     every period replans (set execution = \"chunk\" or remove this key)",
+                     every period replans (set execution = \"chunk\", or leave n_action_steps \
+                     unset or at 8)",
                     self.n_action_steps
                 ),
             ));

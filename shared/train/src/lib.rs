@@ -100,28 +100,26 @@ pub fn save_tensors_atomic(
     let mut tmp = path.as_os_str().to_owned();
     tmp.push(".partial");
     let tmp = PathBuf::from(tmp);
-    let saved = candle_core::safetensors::save(tensors, &tmp)
-        .map_err(Into::into)
-        .and_then(|()| shareable(&tmp))
+    // The mode of a file created here as any other (0666 less the umask): safetensors 0.8 writes
+    // through a `tempfile`, whose files are 0600, so weights meant to be shipped, copied into a
+    // container or read by another user's service would otherwise be private to their writer.
+    // (A `.partial` left by a crash keeps its mode through `File::create`: gone first.)
+    let _ = std::fs::remove_file(&tmp);
+    let saved = std::fs::File::create(&tmp)
+        .and_then(|f| f.metadata())
+        .map_err(io_err(&tmp))
+        .and_then(|probe| {
+            candle_core::safetensors::save(tensors, &tmp).map_err(|e| {
+                Error::Invalid(format!("{}: cannot write the tensors: {e}", tmp.display()))
+            })?;
+            std::fs::set_permissions(&tmp, probe.permissions()).map_err(io_err(&tmp))
+        })
         .and_then(|()| std::fs::rename(&tmp, path).map_err(io_err(path)));
     // A full disk leaves no half-written `.partial` behind.
     if saved.is_err() {
         let _ = std::fs::remove_file(&tmp);
     }
     saved
-}
-
-/// Makes `path` readable by everyone (0644), as any other file the trainer writes. safetensors
-/// 0.8 writes through a `tempfile`, whose files are 0600: weights meant to be shipped, copied into
-/// a container or read by another user's service would otherwise be private to their writer.
-fn shareable(path: &std::path::Path) -> Result<()> {
-    #[cfg(unix)]
-    {
-        use std::os::unix::fs::PermissionsExt;
-        std::fs::set_permissions(path, std::fs::Permissions::from_mode(0o644))
-            .map_err(io_err(path))?;
-    }
-    Ok(())
 }
 
 /// A ChaCha stream for one purpose of one run: independent of every other stream of the run.

@@ -86,15 +86,19 @@ fn loss_falls_on_a_fixed_frame() {
     assert!(dir.path().join("loss.svg").exists());
     let csv = std::fs::read_to_string(dir.path().join("metrics.csv")).unwrap();
     assert!(csv.contains(",val,"), "validation rows are logged");
-    // Weights are shareable files (safetensors' own writer makes them 0600).
+    // Weights get the mode of any other file the trainer writes (0666 less the umask), not the
+    // 0600 of safetensors' own tempfile writer.
     #[cfg(unix)]
-    for f in [
-        dir.path().join("teacher.safetensors"),
-        dir.path().join("checkpoint").join(checkpoint::TENSORS),
-    ] {
+    {
         use std::os::unix::fs::PermissionsExt;
-        let mode = std::fs::metadata(&f).unwrap().permissions().mode() & 0o777;
-        assert_eq!(mode, 0o644, "{}: mode {mode:o}", f.display());
+        let mode = |f: &std::path::Path| std::fs::metadata(f).unwrap().permissions().mode() & 0o777;
+        let csv_mode = mode(&dir.path().join("metrics.csv"));
+        for f in [
+            dir.path().join("teacher.safetensors"),
+            dir.path().join("checkpoint").join(checkpoint::TENSORS),
+        ] {
+            assert_eq!(mode(&f), csv_mode, "{}: mode {:o}", f.display(), mode(&f));
+        }
     }
 }
 
