@@ -49,6 +49,8 @@ fn settings(
             "--sim-seed" => p.camera.sim_seed = value().parse().unwrap(),
             "--bundle" => p.models.bundle = Some(value().into()),
             "--n-action-steps" => p.n_action_steps = value().parse().unwrap(),
+            "--rate-hz" => p.rate_hz = value().parse().unwrap(),
+            "--rebase-max-age" => p.rebase_max_age = value().parse().unwrap(),
             "--execution" => {
                 p.execution =
                     <r3dp_settings::Execution as clap::ValueEnum>::from_str(&value(), false)
@@ -763,25 +765,29 @@ fn bad_camera_sources_are_clear_errors() {
 #[test]
 fn realtime_fast_path_never_waits_for_a_slow_encoder_and_rebases_when_its_feature_arrives() {
     let _one = one_pipeline();
-    let (tau, frames) = (4, 80);
+    // 5 Hz and 2 s encodes of the newest frame: each S3DF arrives ~10 frames after its frame, within
+    // the replay bound.
+    let (tau, frames, max_age) = (4, 40, 64u64);
     let ns = Namespace::unique("decouple");
     let out = std::env::temp_dir().join(format!("r3dp-pipeline-{ns}"));
-    let mut p = Pipeline::start_with(&ns, "realtime", tau, &out, &["--extra-delay-ms", "2000"]);
+    let common = ["--rate-hz", "5", "--rebase-max-age", "64"];
+    let slow = ["--extra-delay-ms", "2000", "--schedule", "free-running"];
+    let mut p = Pipeline::start_all(&ns, "realtime", tau, &out, &common, &slow);
     let tp = Transport::new(&ns, "test-taps").unwrap();
     let mut taps = Taps::open_with(&tp, None);
-    p.start_camera(&ns, "realtime", tau, &out, frames);
+    let mut cam_args = common.to_vec();
+    let n = frames.to_string();
+    cam_args.extend(["--frames", &n]);
+    p.start_camera_with(&ns, "realtime", tau, &out, &cam_args);
     let seen = taps.collect_until(Duration::from_secs(120), |s| {
         s.r3df_key.contains_key(&(frames - 1))
     });
     let stdout = p.stop();
     let _ = std::fs::remove_dir_all(&out);
+    let fast = &stdout["fast-encoder"];
     // Every frame yields an R3DF, unless the queue in front of the fast encoder overflowed while the
     // two cores were busy — and then it is counted, never silent.
-    let dropped: u64 = stdout["fast-encoder"]
-        .rsplit("frames dropped ")
-        .next()
-        .and_then(|t| t.trim().parse().ok())
-        .unwrap_or_else(|| panic!("no drop count in {:?}", stdout["fast-encoder"]));
+    let dropped = count_after(fast, "frames dropped");
     let missing: Vec<u64> = (0..frames)
         .filter(|i| !seen.r3df_key.contains_key(i))
         .collect();
@@ -794,13 +800,14 @@ fn realtime_fast_path_never_waits_for_a_slow_encoder_and_rebases_when_its_featur
         dropped,
         "R3DF missing for {missing:?}, fast encoder counted {dropped} drops"
     );
-    // The fast path did not stall on the 2 s encodes.
+    // The fast path did not stall on the 2 s encodes (a replay of ~10 TFPNet passes is not one).
     let worst = seen.r3df_at.windows(2).map(|w| w[1] - w[0]).max().unwrap();
     assert!(
         worst < Duration::from_millis(2000),
         "R3DF stream stalled for {worst:?}"
     );
-    // It rebased on late S3DFs: key frames are multiples of τ, and some R3DFs are far from theirs.
+    // It rebased on late S3DFs by replaying the chain from them: keys move forward, never past
+    // their frame, and some R3DFs are far from theirs.
     let keys: Vec<(u64, u64)> = seen
         .r3df_key
         .iter()
@@ -808,12 +815,18 @@ fn realtime_fast_path_never_waits_for_a_slow_encoder_and_rebases_when_its_featur
         .filter(|(_, k)| *k != u64::MAX)
         .collect();
     assert!(!keys.is_empty(), "the fast encoder never rebased");
-    assert!(keys.iter().all(|(_, k)| k % tau == 0), "{keys:?}");
+    assert!(keys.iter().all(|(id, k)| k <= id), "{keys:?}");
+    assert!(keys.windows(2).all(|w| w[0].1 <= w[1].1), "{keys:?}");
     let distinct: std::collections::BTreeSet<u64> = keys.iter().map(|(_, k)| *k).collect();
     assert!(distinct.len() >= 2, "only one rebase: {distinct:?}");
     assert!(
         keys.iter().any(|(id, k)| id - k > tau),
         "no R3DF more than τ frames after its key frame: the slow encoder was not late"
+    );
+    assert!(count_after(fast, "times (") >= 1, "no late rebase: {fast}");
+    assert!(
+        keys.iter().all(|(id, k)| id - k <= max_age + tau),
+        "{keys:?}"
     );
 }
 
@@ -974,9 +987,9 @@ fn naive_mode_runs_vggt_on_every_frame_through_the_same_services() {
     for (id, keys) in &seen.r3df_key {
         assert_eq!(keys, &vec![*id], "frame {id}");
     }
-    // The R3DF is VGGT's S3DF of that very frame, unchanged.
+    // The R3DF is VGGT's S3DF of that very frame, served as the trainer stores it (f16).
     for id in [0, 5] {
-        assert_close(&seen.key_r3df[&id], &expected_s3df(&ns, "naive", 8, id), id);
+        assert_close(&seen.key_r3df[&id], &expected_r3df(&ns, "naive", 8, id), id);
     }
 }
 
@@ -989,8 +1002,9 @@ fn count_after(text: &str, label: &str) -> u64 {
         .unwrap_or_else(|| panic!("no count after {label:?} in: {text}"))
 }
 
-/// VGGT's S3DF of synthetic frame `id`, computed in this process with the services' models.
-fn expected_s3df(ns: &Namespace, mode: &str, tau: u64, id: u64) -> Vec<f32> {
+/// The R3DF a key frame `id` of the synthetic camera is served, computed in this process with the
+/// services' models: `G(S3DF, I)` (naive: the S3DF itself), rounded to f16 as the trainer stores it.
+fn expected_r3df(ns: &Namespace, mode: &str, tau: u64, id: u64) -> Vec<f32> {
     let (p, _) = settings(ns, mode, tau, std::path::Path::new("/tmp"), &[]);
     let vggt = r3dp_pipeline::models::vggt(&p, None).unwrap();
     let probe = r3dp_transport::pattern::frame_header(0, p.views, p.height, p.width, p.proprio_dim);
@@ -998,7 +1012,14 @@ fn expected_s3df(ns: &Namespace, mode: &str, tau: u64, id: u64) -> Vec<f32> {
     let h = r3dp_pipeline::camera::synthetic::frame(&p, id, &mut payload);
     let images = r3dp_pipeline::frame::images(&h, &payload).unwrap();
     let taps = vggt.config().dpt_taps.to_vec();
-    r3dp_pipeline::models::s3df(&vggt, &images, &taps)
+    let s3df = r3dp_pipeline::models::s3df(&vggt, &images, &taps).unwrap();
+    let chain = if r3dp_pipeline::models::runs_tfpnet(&p) {
+        let g = r3dp_pipeline::models::tfpnet(&p, None).unwrap();
+        g.forward(&s3df, &images).unwrap()
+    } else {
+        s3df
+    };
+    r3dp_models::afsc::as_trained(&chain)
         .unwrap()
         .flatten_all()
         .unwrap()
@@ -1006,7 +1027,8 @@ fn expected_s3df(ns: &Namespace, mode: &str, tau: u64, id: u64) -> Vec<f32> {
         .unwrap()
 }
 
-/// Equal up to float reordering (the services and this process may split work differently).
+/// Equal up to float reordering (the services and this process may split work differently) and
+/// the f16 rounding that reordering can flip (one f16 step, < 1e-3 of the value).
 fn assert_close(got: &[f32], want: &[f32], id: u64) {
     assert_eq!(got.len(), want.len(), "frame {id}: feature size");
     let scale = want.iter().fold(1f32, |m, x| m.max(x.abs()));
@@ -1016,13 +1038,14 @@ fn assert_close(got: &[f32], want: &[f32], id: u64) {
         .map(|(a, b)| (a - b).abs())
         .fold(0f32, f32::max);
     assert!(
-        worst <= 1e-4 * scale,
-        "frame {id}: R3DF differs from the frame's S3DF by {worst} (scale {scale})"
+        worst <= 1e-3 * scale,
+        "frame {id}: R3DF differs from the expected one by {worst} (scale {scale})"
     );
 }
 
 /// The paper's in-line placement: no slow-encoder process; the fast encoder runs VGGT itself on
-/// each key frame (ids ≡ 0 mod τ) and TFPNet on the frames between.
+/// each key frame (ids ≡ 0 mod τ), serving `G(S3DF, I)` as training does, and TFPNet on the frames
+/// between.
 #[test]
 fn inline_mode_encodes_key_frames_inside_the_fast_encoder_without_a_slow_process() {
     let _one = one_pipeline();
@@ -1068,15 +1091,16 @@ fn inline_mode_encodes_key_frames_inside_the_fast_encoder_without_a_slow_process
     let keys_seen = seen.r3df_key.keys().filter(|&&id| id % tau == 0).count() as u64;
     assert!(keys_seen >= 1, "no key frame processed: {fast}");
     assert_eq!(count_after(fast, "rebased"), keys_seen, "{fast}");
+    // A key frame is served G(S3DF, I_k), as training computes it, not the S3DF itself.
     for (&id, r3df) in &seen.key_r3df {
-        assert_close(r3df, &expected_s3df(&ns, "inline", tau, id), id);
+        assert_close(r3df, &expected_r3df(&ns, "inline", tau, id), id);
     }
     for (&id, keys) in &seen.r3df_key {
         assert_eq!(keys.len(), 1, "frame {id}: R3DF count");
         let key = keys[0];
         assert!(key <= id && key % tau == 0, "frame {id}: key frame {key}");
         if id % tau == 0 {
-            assert_eq!(key, id, "a key frame's own VGGT feature is its R3DF");
+            assert_eq!(key, id, "a key frame's chain is rooted on its own S3DF");
         }
     }
 

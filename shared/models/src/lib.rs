@@ -10,7 +10,9 @@
 //! - [`block`]: transformer blocks shared by DINOv2, TFPNet and the VGGT aggregator (q/k norm, 2-D RoPE);
 //! - [`dinov2`]: DINOv2 with registers and PyTorch-exact positional-embedding interpolation;
 //! - [`tfpnet`]: the fast feature predictor `F_t = G(F_{t−1}, I_t)`;
-//! - [`policy`]: the observation encoder and action head of every ablation variant.
+//! - [`policy`]: the observation encoder and action head of every ablation variant;
+//! - [`afsc`]: the asynchronous fast–slow schedule (which feature each observation is served), the
+//!   one definition training, evaluation and the fast encoder share.
 //!
 //! Every trainable layer is built from `r3dp-nn`, whose gradients are checked against finite
 //! differences, and every model here has a gradient check (or, for the full ResNet and DINOv2, a
@@ -19,6 +21,7 @@
 //! Model code never opens files: callers build a `VarBuilder` (from a checkpoint, or seeded random
 //! weights with [`r3dp_nn::seeded_var_builder`]) and hand it in.
 
+pub mod afsc;
 pub mod block;
 pub mod checkpoint;
 pub mod conditional_unet1d;

@@ -207,6 +207,10 @@ pub struct Pipeline {
     pub mode: Mode,
     /// Key-frame period τ in frames (naive mode: every frame is a key frame).
     pub tau: u64,
+    /// Realtime: observations an S3DF may arrive late and still be rebased onto (the fast encoder
+    /// replays TFPNet's chain from that key frame's kept images, one pass per observation since
+    /// it: `r3dp_models::afsc`); older ones are dropped and counted. 0: only on-time S3DFs. 0..=64.
+    pub rebase_max_age: u64,
     /// Views per frame.
     pub views: u32,
     /// Image height, a multiple of 14 (the patch models' grid) from 32 to 8190.
@@ -246,6 +250,7 @@ impl Default for Pipeline {
             namespace: "r3dp".into(),
             mode: Mode::Realtime,
             tau: 8,
+            rebase_max_age: 8,
             views: 2,
             height: 126,
             width: 224,
@@ -476,6 +481,15 @@ impl Pipeline {
                 format!(
                     "{}: expected seconds from 0 to 1e9 (0 = until interrupted)",
                     self.duration
+                ),
+            ));
+        }
+        if self.rebase_max_age > 64 {
+            return Err(bad(
+                "pipeline.rebase_max_age",
+                format!(
+                    "{}: expected 0..=64 observations (each one a TFPNet pass on a late rebase)",
+                    self.rebase_max_age
                 ),
             ));
         }
@@ -768,6 +782,7 @@ mod tests {
         assert_eq!(key(&|p| p.rate_hz = f64::NAN), "pipeline.rate_hz");
         assert_eq!(key(&|p| p.duration = 1e300), "pipeline.duration");
         assert_eq!(key(&|p| p.ready_timeout = 1e300), "pipeline.ready_timeout");
+        assert_eq!(key(&|p| p.rebase_max_age = 65), "pipeline.rebase_max_age");
         assert_eq!(key(&|p| p.width = 14 * 1000), "pipeline.width");
         assert_eq!(key(&|p| p.duration = -1.0), "pipeline.duration");
         assert_eq!(key(&|p| p.namespace = "a b".into()), "pipeline.namespace");

@@ -175,7 +175,7 @@ fn episode(
         ..EnvConfig::default()
     };
     let mut env = Env::new(task, seed, config)?;
-    let mut online = source.map(|s| s.online(tau));
+    let mut online = source.map(|s| s.online(tau)).transpose()?;
     let scale = net.info.model.image_scale;
     let mut inferences = 0u64;
     let mut first_grasp_step = None;

@@ -19,6 +19,7 @@
 use crate::tfpnet::{self, Teacher};
 use crate::{Error, Result};
 use candle_core::{DType, Device, Tensor};
+use r3dp_models::afsc::{self, Afsc, Obs};
 use r3dp_models::policy::{N_ACTION_STEPS, Variant};
 use r3dp_models::tfpnet::Tfpnet;
 use std::path::{Path, PathBuf};
@@ -63,13 +64,21 @@ pub enum FeatureSource {
     },
 }
 
+/// The AFSC schedule of the training chain of residue `r` (frames `r, r + stride, …`, indexed by
+/// position on the chain): its key frames are `r` itself and every `stride·tau`-th frame from
+/// `o_r = r·(stride + 1) mod stride·tau` (see the module doc).
+pub fn chain_schedule(r: usize, stride: usize, tau: u64) -> afsc::Schedule {
+    let period = stride * tau as usize;
+    let o = (r * (stride + 1)) % period;
+    // `o − r` is a multiple of `stride`: `o = 9r − 8τm` at stride 8.
+    let phase = ((o as i64 - r as i64) / stride as i64).rem_euclid(tau as i64) as u64;
+    afsc::Schedule { tau, phase }
+}
+
 /// Whether frame `t` is a key frame of its training chain (observations every `stride` frames,
 /// a key frame every `tau` observations; see the module doc).
 pub fn is_key_frame(t: usize, stride: usize, tau: u64) -> bool {
-    let period = stride * tau as usize;
-    let r = t % stride;
-    let o = (r * (stride + 1)) % period;
-    t == r || (t >= o && (t - o).is_multiple_of(period))
+    chain_schedule(t % stride, stride, tau).is_key((t / stride) as u64)
 }
 
 /// Full-resolution planar RGB8 `[V, 3, H, W]` → `(V, 3, H, W)` in [0, 1].
@@ -189,17 +198,25 @@ impl FeatureSource {
                 tau,
                 ..
             } => {
+                // Each residue's chain is one AFSC episode whose S3DFs are always on time.
+                let g = afsc::Fast::Tfpnet(tfpnet);
                 for r in 0..N_ACTION_STEPS.min(frames.len()) {
-                    let mut prev: Option<Tensor> = None;
-                    for t in (r..frames.len()).step_by(N_ACTION_STEPS) {
+                    let cfg = afsc::Config {
+                        schedule: chain_schedule(r, N_ACTION_STEPS, *tau),
+                        max_age: 0,
+                        rebase: afsc::Rebase::Replay,
+                    };
+                    let mut chain = Afsc::new(cfg, unused_zero()?);
+                    for (n, t) in (r..frames.len()).step_by(N_ACTION_STEPS).enumerate() {
                         let img = full_images(frames[t], v, h, w)?;
-                        let base = match prev.take() {
-                            Some(p) if !is_key_frame(t, N_ACTION_STEPS, *tau) => p,
-                            _ => teacher.s3df(&img)?,
+                        let o = Obs {
+                            id: n as u64,
+                            episode_start: 0,
                         };
-                        let f = tfpnet.forward(&base, &img)?;
-                        out[t] = Some(f.clone());
-                        prev = Some(f);
+                        if chain.wants(&o) {
+                            chain.s3df(o.id, teacher.s3df(&img)?);
+                        }
+                        out[t] = Some(chain.observe(o, img, &g)?.feature);
                     }
                 }
             }
@@ -219,57 +236,60 @@ impl FeatureSource {
 
     /// The online schedule for one closed-loop episode; `tau` overrides the trained τ (the paper
     /// evaluates one policy at several τ without retraining).
-    pub fn online(&self, tau: Option<u64>) -> Online<'_> {
-        let trained = match self {
-            Self::Chained { tau, .. } => *tau,
-            Self::Teacher(_) => 1,
+    pub fn online(&self, tau: Option<u64>) -> Result<Online<'_>> {
+        let (teacher, fast, trained) = match self {
+            Self::Chained {
+                teacher,
+                tfpnet,
+                tau,
+                ..
+            } => (teacher, afsc::Fast::Tfpnet(tfpnet), *tau),
+            Self::Teacher(t) => (t, afsc::Fast::Identity, 1),
         };
-        Online {
-            src: self,
-            tau: tau.unwrap_or(trained).max(1),
-            prev: None,
+        let tau = tau.unwrap_or(trained).max(1);
+        Ok(Online {
+            teacher,
+            fast,
+            // In process every S3DF is on time: nothing is ever late or kept.
+            chain: Afsc::new(afsc::Config::deploy(tau, 0), unused_zero()?),
             inferences: 0,
-        }
+        })
     }
 }
 
-/// The feature of each observation as a deployment computes it, in order.
+/// The first base of a chain whose first observation always has its S3DF (never used: a feature
+/// of the wrong shape, so a use would be an error, not a silent zero feature).
+fn unused_zero() -> Result<Tensor> {
+    Ok(Tensor::zeros(1, DType::F32, &Device::Cpu)?)
+}
+
+/// The feature of each observation as a deployment computes it, in order: the [`Afsc`] core with
+/// every S3DF on time (lockstep's and inline's schedule).
 pub struct Online<'a> {
-    src: &'a FeatureSource,
-    tau: u64,
-    prev: Option<Tensor>,
+    teacher: &'a Teacher,
+    fast: afsc::Fast<'a>,
+    chain: Afsc<Tensor, Tensor>,
     inferences: u64,
 }
 
 impl Online<'_> {
-    /// The feature `(taps, V, P, D)` of the next observation's full-resolution images.
+    /// The feature `(taps, V, P, D)` of the next observation's full-resolution images, as served
+    /// (rounded as the trainer's cache stores it, the chain kept in f32 as there).
     pub fn next(&mut self, images: &Tensor) -> Result<Tensor> {
-        let i = self.inferences;
+        let o = Obs {
+            id: self.inferences,
+            episode_start: 0,
+        };
         self.inferences += 1;
-        match self.src {
-            FeatureSource::Teacher(t) => t.s3df(images),
-            FeatureSource::Chained {
-                teacher, tfpnet, ..
-            } => {
-                let base = match self.prev.take() {
-                    Some(p) if !i.is_multiple_of(self.tau) => p,
-                    _ => teacher.s3df(images)?,
-                };
-                let f = tfpnet.forward(&base, images)?;
-                self.prev = Some(f.clone());
-                Ok(f)
-            }
+        if self.chain.wants(&o) {
+            self.chain.s3df(o.id, self.teacher.s3df(images)?);
         }
-        // Served as the trainer's cache stores it (f16), the chain itself kept in f32 as there.
-        .and_then(|f| Ok(f.to_dtype(DType::F16)?.to_dtype(DType::F32)?))
+        Ok(self.chain.observe(o, images.clone(), &self.fast)?.feature)
     }
 
     /// How many observations were key frames so far (teacher passes).
     pub fn key_frames(&self) -> u64 {
-        match self.src {
-            FeatureSource::Teacher(_) => self.inferences,
-            FeatureSource::Chained { .. } => self.inferences.div_ceil(self.tau),
-        }
+        self.chain.counts().rebases
     }
 }
 
@@ -314,6 +334,20 @@ mod tests {
             );
             for p in 0..tau as usize {
                 assert!(pos.contains(&p), "stride {stride} τ {tau}: position {p}");
+            }
+        }
+        // The chain schedules are the closed form the caches were built with.
+        for (stride, tau) in [(8, 8), (8, 2), (8, 3), (4, 3), (1, 5), (8, 1)] {
+            let period = stride * tau as usize;
+            for t in 0..400 {
+                let r = t % stride;
+                let o = (r * (stride + 1)) % period;
+                let closed = t == r || (t >= o && (t - o).is_multiple_of(period));
+                assert_eq!(
+                    is_key_frame(t, stride, tau),
+                    closed,
+                    "stride {stride} τ {tau} t {t}"
+                );
             }
         }
         // τ = 8 at stride 8: residue 0 is the deployment schedule (key frames at 0, 64, 128, …)
