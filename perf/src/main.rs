@@ -8,6 +8,7 @@
 //! iceoryx2 when `receive` returns it (the bytes are already in its address space), for the socket when
 //! `read_exact` has copied the last byte. Results come from HDR histograms.
 
+mod afsc;
 mod common;
 mod faults;
 mod memory;
@@ -60,6 +61,8 @@ enum Cmd {
     Memory(memory::Args),
     /// Simulator steps/s (physics + both views) and scripted-expert success rates.
     Sim(sim::Args),
+    /// The AFSC core's late rebase: replay against the shortest form, against the in-process chain.
+    Afsc(afsc::Args),
     /// One training step of each network the trainers run, candle's autograd kernels vs r3dp-nn's,
     /// at 1 and 2 threads: forward/backward/optimizer, samples/s, GFLOP/s, per layer type.
     TrainStep(train_step::Args),
@@ -102,6 +105,7 @@ fn main() {
         Cmd::Vggt(a) => vggt::run(a),
         Cmd::TrainStep(a) => train_step::run(a),
         Cmd::Sim(a) => sim::run(a),
+        Cmd::Afsc(a) => afsc::run(a),
         Cmd::Pipeline(a) => pipeline::run(a),
         Cmd::Placement(a) => placement::run(a),
         Cmd::Memory(a) => memory::run(a),

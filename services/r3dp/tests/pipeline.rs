@@ -1179,3 +1179,196 @@ fn a_frame_with_the_wrong_view_count_is_rejected_and_the_services_keep_running()
         stdout["fuser"]
     );
 }
+
+/// The R3DFs a fast encoder published, by frame: its key frame and its values.
+fn collect_r3dfs(
+    sub: &mut Subscriber<TensorHeader>,
+    until_id: u64,
+    timeout: Duration,
+) -> BTreeMap<u64, (u64, Vec<f32>)> {
+    let mut got = BTreeMap::new();
+    let deadline = Instant::now() + timeout;
+    while !got.contains_key(&until_id) && Instant::now() < deadline {
+        while let Some(s) = sub.try_next().unwrap() {
+            let h = s.header();
+            let prev = got.insert(
+                h.source_frame_id,
+                (h.keyframe_id, s.payload_f32().unwrap().to_vec()),
+            );
+            assert!(prev.is_none(), "two R3DFs of frame {}", h.source_frame_id);
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    got
+}
+
+/// Every mode serves exactly the features of the AFSC core (`r3dp_models::afsc`), re-run in this
+/// process on the same synthetic frames with the services' models: lockstep and inline with each
+/// key frame's S3DF on time (the in-process chain of training and `r3dp eval policy`), realtime with
+/// a slow encoder that makes S3DFs arrive several frames late, each delivered to the re-run core
+/// where the R3DF stream shows it was used (the key changing to `k` at frame `j`: S3DF_k before
+/// `j`). Bit-exact: one thread here and in the services.
+#[test]
+fn every_mode_serves_exactly_the_features_the_afsc_core_computes() {
+    use r3dp_models::afsc::{self, Afsc, Made, Obs};
+    let _one = one_pipeline();
+    // The in-process models on one thread, as the services (read on each call by candle).
+    // SAFETY: the other tests of this binary only read the variable, and `one_pipeline` runs them
+    // one at a time.
+    unsafe {
+        std::env::set_var("RAYON_NUM_THREADS", "1");
+        std::env::set_var("CANDLE_NUM_THREADS", "1");
+    }
+    let tau = 4u64;
+    let common = ["--rate-hz", "5", "--rebase-max-age", "64"];
+    for (mode, frames, slow_extra) in [
+        ("lockstep", 13u64, &[][..]),
+        ("inline", 13, &[][..]),
+        // Encodes slower than the key frames come (1 s after each, every 0.8 s): the S3DFs fall further
+        // behind, 1, 2, 3… observations.
+        ("realtime", 30, &["--extra-delay-ms", "1000"][..]),
+    ] {
+        let ns = Namespace::unique(&format!("afsc-{mode}"));
+        let out = std::env::temp_dir().join(format!("r3dp-pipeline-{ns}"));
+        let names: &[&'static str] = if mode == "inline" {
+            &["fast-encoder"]
+        } else {
+            &["slow-encoder", "fast-encoder"]
+        };
+        let mut services = Vec::new();
+        for &name in names {
+            let mut extra = common.to_vec();
+            if name == "slow-encoder" {
+                extra.extend_from_slice(slow_extra);
+            }
+            services.push((
+                name,
+                ChildGuard::spawn(command(name, &ns, mode, tau, &out, &extra)),
+            ));
+        }
+        for (_, s) in &mut services {
+            s.wait_for_line("ready", Duration::from_secs(120));
+        }
+        let mut p = Pipeline {
+            services,
+            camera: None,
+        };
+        let tp = Transport::new(&ns, "test-r3df").unwrap();
+        let delivery = if mode == "lockstep" {
+            Delivery::Lossless { depth: 4 }
+        } else {
+            Stream::R3df.realtime_delivery()
+        };
+        let mut sub: Subscriber<TensorHeader> = tp
+            .subscriber(
+                Stream::R3df,
+                ReadMode::Queue,
+                PortOptions::default().delivery(delivery),
+            )
+            .unwrap();
+        for _ in 0..3 {
+            let _ = sub.try_next().unwrap();
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        let n = frames.to_string();
+        let subscribers = names.len().to_string();
+        let mut cam_args = common.to_vec();
+        cam_args.extend(["--frames", &n, "--wait-subscribers", &subscribers]);
+        p.start_camera_with(&ns, mode, tau, &out, &cam_args);
+        let got = collect_r3dfs(&mut sub, frames - 1, Duration::from_secs(240));
+        let stdout = p.stop();
+        let _ = std::fs::remove_dir_all(&out);
+        let fast = &stdout["fast-encoder"];
+        assert_eq!(
+            got.len() as u64 + count_after(fast, "frames dropped"),
+            frames,
+            "{mode}: every frame's R3DF reached the test or was counted dropped: {fast}"
+        );
+
+        // The core, re-run here.
+        let (s, _) = settings(&ns, mode, tau, &out, &common);
+        let vggt = r3dp_pipeline::models::vggt(&s, None).unwrap();
+        let tfpnet = r3dp_pipeline::models::tfpnet(&s, None).unwrap();
+        let taps = vggt.config().dpt_taps.to_vec();
+        let probe =
+            r3dp_transport::pattern::frame_header(0, s.views, s.height, s.width, s.proprio_dim);
+        let mut payload = vec![0u8; r3dp_schemas::WireHeader::payload_bytes(&probe).unwrap()];
+        let mut images = |id: u64| {
+            let h = r3dp_pipeline::camera::synthetic::frame(&s, id, &mut payload);
+            r3dp_pipeline::frame::images(&h, &payload).unwrap()
+        };
+        let zero = candle_core::Tensor::zeros(
+            (taps.len(), 1, 1, 1),
+            candle_core::DType::F32,
+            &candle_core::Device::Cpu,
+        )
+        .unwrap();
+        let mut core = Afsc::new(afsc::Config::deploy(tau, s.rebase_max_age), zero);
+        let mut key = u64::MAX;
+        let (mut late, mut oldest) = (0, 0);
+        for (&id, (k, values)) in &got {
+            assert_ne!(*k, u64::MAX, "{mode}: frame {id} derives from no S3DF");
+            let img = images(id);
+            if *k != key {
+                let s3df = if *k == id {
+                    r3dp_pipeline::models::s3df(&vggt, &img, &taps).unwrap()
+                } else {
+                    r3dp_pipeline::models::s3df(&vggt, &images(*k), &taps).unwrap()
+                };
+                core.s3df(*k, s3df);
+                key = *k;
+            }
+            let obs = Obs {
+                id,
+                episode_start: 0,
+            };
+            let served = core
+                .observe(obs, img, &afsc::Fast::Tfpnet(&tfpnet))
+                .unwrap();
+            assert_eq!(served.key, Some(*k), "{mode}: frame {id}");
+            if mode != "realtime" {
+                assert!(
+                    served.made == Made::Chained || served.made == Made::OnTime,
+                    "{mode}: frame {id}: {:?}",
+                    served.made
+                );
+                assert_eq!(
+                    *k,
+                    id / tau * tau,
+                    "{mode}: frame {id}: the trained chain's key"
+                );
+            }
+            if let Made::Late { s3df } = served.made {
+                late += 1;
+                oldest = oldest.max(id - s3df);
+            }
+            let want: Vec<f32> = served.feature.flatten_all().unwrap().to_vec1().unwrap();
+            let worst = values
+                .iter()
+                .zip(&want)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0f32, f32::max);
+            assert!(
+                values.len() == want.len()
+                    && values
+                        .iter()
+                        .zip(&want)
+                        .all(|(a, b)| a.to_bits() == b.to_bits()),
+                "{mode}: frame {id} (key {k}, {:?}): served R3DF differs from the core's by {worst}",
+                served.made
+            );
+        }
+        if mode == "realtime" {
+            // One observation late, replay and the shortest form agree: only a longer delay tells
+            // the served chain from the shortest one.
+            assert!(
+                oldest >= 2,
+                "no S3DF replayed onto from 2 or more observations back ({late} late rebases): {fast}"
+            );
+        }
+        eprintln!(
+            "{mode}: {} R3DFs equal the core's, {late} late rebases, the oldest {oldest} observations back",
+            got.len()
+        );
+    }
+}

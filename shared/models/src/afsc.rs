@@ -242,14 +242,14 @@ impl<F: Clone, I: Clone> Afsc<F, I> {
             } else {
                 self.counts.out_of_order += 1;
             }
-        } else if self.held.contains_key(&id) {
-            self.counts.duplicates += 1;
-        } else {
-            self.held.insert(id, feature);
+        } else if let std::collections::btree_map::Entry::Vacant(e) = self.held.entry(id) {
+            e.insert(feature);
             while self.held.len() > MAX_HELD {
                 self.held.pop_first();
                 self.counts.dropped += 1;
             }
+        } else {
+            self.counts.duplicates += 1;
         }
     }
 
