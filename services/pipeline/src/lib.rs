@@ -7,8 +7,9 @@
 //! `ready` on stdout, runs until its input ends or SIGINT/SIGTERM, records per-stage HDR latencies and
 //! heartbeats ([`monitor`]) and writes the histograms to `<out>/<node>/<stage>.json` on exit.
 //!
-//! Modes (`design.md` §2): **realtime** — the fast encoder never waits for the slow one and rebases
-//! whenever a newer S3DF has arrived; **lockstep** — every stream is lossless, key frames are exactly
+//! Modes (`design.md` §2), each serving the features of the one AFSC core (`r3dp_models::afsc`):
+//! **realtime** — the fast encoder never waits for the slow one (but at an episode start) and
+//! replays the trained chain from a late S3DF when it arrives; **lockstep** — every stream is lossless, key frames are exactly
 //! the ids ≡ 0 (mod τ), the fast encoder waits for their S3DF and a simulator camera runs on simulated
 //! time (deterministic on any machine); **naive** — VGGT on every frame and no TFPNet (the DP+VGGT
 //! baseline); **inline** — VGGT inside the fast encoder on the key frames (the paper's measurement).

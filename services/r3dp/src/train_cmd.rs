@@ -161,7 +161,8 @@ pub struct EvalPolicyArgs {
     /// Closed-loop episodes.
     #[arg(long, default_value_t = 100)]
     episodes: usize,
-    /// The first episode seed (the seeds must not overlap the training episodes').
+    /// The first episode seed (the seeds must not overlap the training episodes'; with --live:
+    /// instead of the config's `camera.sim_seed`).
     #[arg(long, required_unless_present = "live")]
     seed_start: Option<u64>,
     /// R3DP: policy inferences per key frame (default: the τ it was trained with; with --live:
@@ -184,8 +185,8 @@ pub struct EvalPolicyArgs {
     threads: usize,
     /// Through the five services instead of in process: a pipeline config with a bundle (e.g.
     /// configs/default.toml), run until `--episodes` have finished; the episodes' seeds are
-    /// the config's `sim_seed` onwards. Prints the success rate next to the latency table.
-    #[arg(long, conflicts_with_all = ["task", "seed_start"])]
+    /// `--seed-start` (or the config's `sim_seed`) onwards. Prints the success rate next to the latency table.
+    #[arg(long, conflicts_with = "task")]
     live: Option<PathBuf>,
     /// With --live: the mode, overriding the config's (`lockstep`: deterministic, simulated time).
     #[arg(long, value_enum, requires = "live")]
@@ -207,6 +208,7 @@ pub fn eval_policy(a: EvalPolicyArgs) -> Result<i32> {
                     ..Default::default()
                 },
                 bundle: a.checkpoint.clone(),
+                seed_start: a.seed_start,
             },
         );
     }

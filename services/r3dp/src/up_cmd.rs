@@ -94,6 +94,8 @@ pub fn up(a: UpArgs) -> Result<i32> {
 pub struct LiveOverrides {
     pub settings: Overrides,
     pub bundle: Option<PathBuf>,
+    /// The first episode's seed, instead of the config's `camera.sim_seed`.
+    pub seed_start: Option<u64>,
 }
 
 /// `r3dp eval policy --live CONFIG --episodes N`: the config's bundle in closed loop through the
@@ -115,6 +117,9 @@ pub fn eval_live(file: &std::path::Path, episodes: u64, o: LiveOverrides) -> Res
                 return Ok(USAGE);
             }
         }
+    }
+    if let Some(s) = o.seed_start {
+        config.pipeline.camera.sim_seed = s;
     }
     let p = config.pipeline.clone();
     let bundle = match r3dp_pipeline::bundle::check(&p) {

@@ -41,7 +41,8 @@ fn bad(key: &str, message: impl Into<String>) -> SettingsError {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
 pub enum Mode {
-    /// Deployment: the fast encoder never waits; it rebases on every newer S3DF.
+    /// Deployment: the fast encoder never waits (but at an episode start); a late S3DF is replayed
+    /// onto the trained chain when it arrives, within `rebase_max_age` (`r3dp_models::afsc`).
     #[default]
     Realtime,
     /// Deterministic: key frames are every τ-th frame of each episode, the fast encoder waits for
