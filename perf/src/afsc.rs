@@ -49,16 +49,16 @@ pub struct Args {
     out: Option<PathBuf>,
 }
 
-/// One closed-loop episode of the policy in process (as `r3dp eval policy` runs it): the
-/// full-resolution images `(V, 3, H, W)` of its first `n` observations.
+/// One closed-loop episode of the policy in process at `tau` (as `r3dp eval policy --tau` runs it):
+/// the full-resolution images `(V, 3, H, W)` of its first `n` observations and the feature each was
+/// served, the in-process chain (every S3DF on time).
 fn observe_policy(
     net: &PolicyNet,
     source: &FeatureSource,
-    task: Task,
-    seed: u64,
+    (task, seed, tau): (Task, u64, u64),
     action_steps: usize,
     n: usize,
-) -> Result<Vec<Tensor>> {
+) -> Result<(Vec<Tensor>, Vec<Tensor>)> {
     let (cw, ch) = net.info.camera_size;
     let config = EnvConfig {
         width: cw as u32,
@@ -66,8 +66,8 @@ fn observe_policy(
         ..EnvConfig::default()
     };
     let mut env = Env::new(task, seed, config)?;
-    let mut online = source.online(None)?;
-    let mut out = Vec::new();
+    let mut online = source.online(Some(tau))?;
+    let (mut out, mut served) = (Vec::new(), Vec::new());
     'run: while out.len() < n && !env.success() && !env.timed_out() {
         let views = env.render();
         let hdr = env.frame_header(out.len() as u64, 0);
@@ -83,6 +83,7 @@ fn observe_policy(
         let noise = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ out.len() as u64;
         out.push(images);
         let chunk = net.act(&obs, Some(&feat), noise)?;
+        served.push(feat);
         for a in chunk.chunks_exact(ACTION_DIM).take(action_steps) {
             env.step(a)?;
             if env.success() || env.timed_out() {
@@ -90,7 +91,7 @@ fn observe_policy(
             }
         }
     }
-    Ok(out)
+    Ok((out, served))
 }
 
 fn mean_cos(a: &Tensor, b: &Tensor) -> Result<f64> {
@@ -147,15 +148,14 @@ pub fn run(a: Args) -> Result<()> {
     let mut before = vec![Stat::default(); a.delays.len()];
     let mut hist = Histograms::new();
     for seed in a.seed_start..a.seed_start + a.episodes {
-        let images = observe_policy(
+        let (images, trained) = observe_policy(
             &policy,
             source.as_ref().expect("checked above"),
-            a.task,
-            seed,
+            (a.task, seed, a.tau),
             a.action_steps,
             a.observations,
         )?;
-        // Each key observation's S3DF, and the in-process chain (every S3DF on time).
+        // Each key observation's S3DF (the roll-out's teacher passes, again: `Online` keeps none).
         let s3df: Vec<Option<Tensor>> = (0..images.len())
             .map(|j| {
                 afsc::Schedule::every(a.tau)
@@ -164,18 +164,6 @@ pub fn run(a: Args) -> Result<()> {
                     .transpose()
             })
             .collect::<r3dp_train::Result<_>>()?;
-        let mut chain = Afsc::new(afsc::Config::deploy(a.tau, 0), zero.clone());
-        let mut trained = Vec::new();
-        for (j, img) in images.iter().enumerate() {
-            let o = Obs {
-                id: j as u64,
-                episode_start: 0,
-            };
-            if let Some(s) = &s3df[j] {
-                chain.s3df(o.id, s.clone());
-            }
-            trained.push(chain.observe(o, img.clone(), &g)?.feature);
-        }
         for (di, &d) in a.delays.iter().enumerate() {
             for (fi, &rebase) in forms.iter().enumerate() {
                 let cfg = afsc::Config {
