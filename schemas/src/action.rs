@@ -15,7 +15,7 @@ const MAX_ACTION_DIM: u32 = 256;
 /// arrives, as the original Diffusion Policy real-robot code does.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
 #[repr(C)]
-#[type_name("r3dp.ActionChunkHeader.v1")]
+#[type_name("r3dp.ActionChunkHeader.v2")]
 pub struct ActionChunkHeader {
     /// Transport bookkeeping.
     pub meta: crate::MsgMeta,

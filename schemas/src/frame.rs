@@ -72,7 +72,7 @@ impl PixelFormat {
 /// `extrinsics[v]` is `T_cw` (4×4, world → camera, OpenCV axes: x right, y down, z forward).
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
 #[repr(C)]
-#[type_name("r3dp.FrameHeader.v1")]
+#[type_name("r3dp.FrameHeader.v2")]
 pub struct FrameHeader {
     /// Transport bookkeeping.
     pub meta: crate::MsgMeta,
@@ -81,6 +81,12 @@ pub struct FrameHeader {
     pub frame_id: u64,
     /// CLOCK_MONOTONIC capture time, ns.
     pub t_capture_ns: u64,
+    /// Seed of the episode this frame belongs to: the simulator's episode seed, what a recording
+    /// carried, 0 for sources without episodes. With `episode_frame` it names the observation
+    /// independently of frame ids, so the policy draws its diffusion noise from the same
+    /// `(episode seed, observation index)` live as `r3dp eval policy` does in process
+    /// (`r3dp_models::policy::noise_seed`); frame ids depend on where a run started.
+    pub episode_seed: u64,
     /// Number of views, 1..=[`MAX_VIEWS`].
     pub num_views: u32,
     /// Image height, pixels.
@@ -215,19 +221,20 @@ mod tests {
 
     #[test]
     fn frame_header_layout_is_pinned() {
-        assert_eq!(size_of::<FrameHeader>(), 872);
+        assert_eq!(size_of::<FrameHeader>(), 880);
         assert_eq!(align_of::<FrameHeader>(), 8);
         assert_eq!(offset_of!(FrameHeader, meta), 0);
         assert_eq!(offset_of!(FrameHeader, frame_id), 32);
         assert_eq!(offset_of!(FrameHeader, t_capture_ns), 40);
-        assert_eq!(offset_of!(FrameHeader, num_views), 48);
-        assert_eq!(offset_of!(FrameHeader, height), 52);
-        assert_eq!(offset_of!(FrameHeader, width), 56);
-        assert_eq!(offset_of!(FrameHeader, pixel_format), 60);
-        assert_eq!(offset_of!(FrameHeader, proprio_len), 64);
-        assert_eq!(offset_of!(FrameHeader, episode_frame), 68);
-        assert_eq!(offset_of!(FrameHeader, intrinsics), 72);
-        assert_eq!(offset_of!(FrameHeader, extrinsics), 360);
+        assert_eq!(offset_of!(FrameHeader, episode_seed), 48);
+        assert_eq!(offset_of!(FrameHeader, num_views), 56);
+        assert_eq!(offset_of!(FrameHeader, height), 60);
+        assert_eq!(offset_of!(FrameHeader, width), 64);
+        assert_eq!(offset_of!(FrameHeader, pixel_format), 68);
+        assert_eq!(offset_of!(FrameHeader, proprio_len), 72);
+        assert_eq!(offset_of!(FrameHeader, episode_frame), 76);
+        assert_eq!(offset_of!(FrameHeader, intrinsics), 80);
+        assert_eq!(offset_of!(FrameHeader, extrinsics), 368);
     }
 
     fn two_view_header() -> FrameHeader {

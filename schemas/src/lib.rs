@@ -14,7 +14,7 @@
 //! The layout is part of the contract: a Python `ctypes` mirror will read these bytes, so every header
 //! derives [`bytemuck::Pod`] (which rejects hidden padding at compile time) and the tests pin sizes,
 //! alignments and field offsets. Changing a field means bumping [`SCHEMA_VERSION`], which is also part
-//! of every iceoryx2 type name (`r3dp.FrameHeader.v1`), so old and new processes refuse to connect.
+//! of every iceoryx2 type name (`r3dp.FrameHeader.v2`), so old and new processes refuse to connect.
 //!
 //! ```
 //! use r3dp_schemas::{FrameHeader, PixelFormat, WireHeader};
@@ -32,6 +32,7 @@
 mod action;
 pub mod clock;
 mod frame;
+mod recorded;
 pub mod streams;
 mod tensor;
 
@@ -40,6 +41,7 @@ pub use frame::{
     FrameHeader, GENERATION_ENV, GENERATION_FRAMES, MAX_VIEWS, PixelFormat, REALTIME_ENV,
     first_frame_id, frame_generation,
 };
+pub use recorded::Recorded;
 pub use streams::{DETERMINISTIC_DELIVERY, Delivery, MAX_NAMESPACE_LEN, Namespace, Stream};
 pub use tensor::{
     DType, MAX_RANK, MAX_STAGES, MAX_TAPS, NO_FRAME, Stage, TensorHeader, TensorKind,
@@ -49,14 +51,14 @@ use iceoryx2::prelude::ZeroCopySend;
 
 /// Version of the wire layout. Bump it whenever any header changes; it is embedded in every header's
 /// iceoryx2 type name and checked on every received sample.
-pub const SCHEMA_VERSION: u32 = 1;
+pub const SCHEMA_VERSION: u32 = 2;
 
 /// Per-message bookkeeping that the transport writes on send. First field of every header.
 #[derive(
     Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable,
 )]
 #[repr(C)]
-#[type_name("r3dp.MsgMeta.v1")]
+#[type_name("r3dp.MsgMeta.v2")]
 pub struct MsgMeta {
     /// [`SCHEMA_VERSION`] of the writer.
     pub schema_version: u32,
@@ -91,6 +93,16 @@ pub enum SchemaError {
         /// Header type.
         header: &'static str,
         /// Bytes the header describes.
+        expected: usize,
+        /// Bytes present.
+        actual: usize,
+    },
+    /// A recorded message is shorter than its header.
+    #[error("{header}: message has {actual} bytes, shorter than the {expected}-byte header")]
+    Short {
+        /// Header type.
+        header: &'static str,
+        /// Bytes of the header.
         expected: usize,
         /// Bytes present.
         actual: usize,

@@ -137,7 +137,7 @@ impl Stage {
 /// so any process can derive stage and end-to-end latency without clock sync on one host.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
 #[repr(C)]
-#[type_name("r3dp.TensorHeader.v1")]
+#[type_name("r3dp.TensorHeader.v2")]
 pub struct TensorHeader {
     /// Transport bookkeeping.
     pub meta: crate::MsgMeta,
@@ -147,6 +147,8 @@ pub struct TensorHeader {
     pub keyframe_id: u64,
     /// Capture time of the source frame, CLOCK_MONOTONIC ns.
     pub t_capture_ns: u64,
+    /// The source frame's `FrameHeader::episode_seed` (what the policy's noise is drawn from).
+    pub episode_seed: u64,
     /// Finish time per [`Stage`], CLOCK_MONOTONIC ns; 0 where the stage did not run.
     pub stage_done_ns: [u64; MAX_STAGES],
     /// A [`TensorKind`] as `u32`.
@@ -157,6 +159,10 @@ pub struct TensorHeader {
     pub rank: u32,
     /// Number of used entries in `taps`, 0..=[`MAX_TAPS`].
     pub num_taps: u32,
+    /// The source frame's `FrameHeader::episode_frame` (its observation index in the episode).
+    pub episode_frame: u32,
+    /// Zero: keeps the header free of padding (`bytemuck::Pod`).
+    pub reserved: u32,
     /// Dimensions; entries past `rank` are 0.
     pub shape: [u32; MAX_RANK],
     /// Aggregator layer ids of the taps; entries past `num_taps` are 0.
@@ -238,6 +244,13 @@ impl TensorHeader {
             self.num_taps.into(),
             "expected at most 8",
         )?;
+        check_field(
+            self.reserved == 0,
+            H,
+            "reserved",
+            self.reserved.into(),
+            "expected 0",
+        )?;
         // Six u32 dimensions can multiply past usize: a wrapped product would describe a small
         // payload for a huge shape.
         let bytes = self
@@ -272,18 +285,21 @@ mod tests {
 
     #[test]
     fn tensor_header_layout_is_pinned() {
-        assert_eq!(size_of::<TensorHeader>(), 192);
+        assert_eq!(size_of::<TensorHeader>(), 208);
         assert_eq!(align_of::<TensorHeader>(), 8);
         assert_eq!(offset_of!(TensorHeader, source_frame_id), 32);
         assert_eq!(offset_of!(TensorHeader, keyframe_id), 40);
         assert_eq!(offset_of!(TensorHeader, t_capture_ns), 48);
-        assert_eq!(offset_of!(TensorHeader, stage_done_ns), 56);
-        assert_eq!(offset_of!(TensorHeader, kind), 120);
-        assert_eq!(offset_of!(TensorHeader, dtype), 124);
-        assert_eq!(offset_of!(TensorHeader, rank), 128);
-        assert_eq!(offset_of!(TensorHeader, num_taps), 132);
-        assert_eq!(offset_of!(TensorHeader, shape), 136);
-        assert_eq!(offset_of!(TensorHeader, taps), 160);
+        assert_eq!(offset_of!(TensorHeader, episode_seed), 56);
+        assert_eq!(offset_of!(TensorHeader, stage_done_ns), 64);
+        assert_eq!(offset_of!(TensorHeader, kind), 128);
+        assert_eq!(offset_of!(TensorHeader, dtype), 132);
+        assert_eq!(offset_of!(TensorHeader, rank), 136);
+        assert_eq!(offset_of!(TensorHeader, num_taps), 140);
+        assert_eq!(offset_of!(TensorHeader, episode_frame), 144);
+        assert_eq!(offset_of!(TensorHeader, reserved), 148);
+        assert_eq!(offset_of!(TensorHeader, shape), 152);
+        assert_eq!(offset_of!(TensorHeader, taps), 176);
     }
 
     #[test]

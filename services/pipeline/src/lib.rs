@@ -19,6 +19,7 @@ pub mod camera;
 pub mod fast_encoder;
 pub mod frame;
 pub mod fuser;
+pub mod inbox;
 pub mod models;
 pub mod monitor;
 pub mod policy;

@@ -42,8 +42,8 @@ pub fn read_tensor(r: &Received<TensorHeader>) -> Result<Tensor> {
     Ok(Tensor::from_slice(r.payload_f32()?, dims, &Device::Cpu)?)
 }
 
-/// The header of a feature tensor (S3DF, R3DF) computed for `frame`: its ids, capture time, taps and
-/// the camera's send time as the camera stage's done time.
+/// The header of a feature tensor (S3DF, R3DF) computed for `frame`: its ids, episode seed and frame,
+/// capture time, taps and the camera's send time as the camera stage's done time.
 pub fn feature_header(
     kind: TensorKind,
     frame: &FrameHeader,
@@ -55,6 +55,8 @@ pub fn feature_header(
         source_frame_id: frame.frame_id,
         keyframe_id: key,
         t_capture_ns: frame.t_capture_ns,
+        episode_seed: frame.episode_seed,
+        episode_frame: frame.episode_frame,
         ..Default::default()
     };
     h.set_taps(taps);

@@ -117,6 +117,9 @@ enum EvalCmd {
     /// A policy's success rate in closed loop in the simulator (Wilson 95 % interval), with
     /// eval_info.json and a roll-out GIF.
     Policy(train_cmd::EvalPolicyArgs),
+    /// Two runs' episodes (live episodes.json or eval_info.json) paired by seed: agreement, the
+    /// first difference and the exact McNemar test.
+    Compare(train_cmd::CompareArgs),
 }
 
 #[derive(Subcommand)]
@@ -166,6 +169,10 @@ fn main() {
             EvalCmd::Vggt(a) => train_cmd::eval_vggt(a),
             EvalCmd::Tfpnet(a) => train_cmd::eval_tfpnet(a),
             EvalCmd::Policy(a) => match train_cmd::eval_policy(a) {
+                Ok(code) => std::process::exit(code),
+                Err(e) => Err(e),
+            },
+            EvalCmd::Compare(a) => match train_cmd::eval_compare(a) {
                 Ok(code) => std::process::exit(code),
                 Err(e) => Err(e),
             },

@@ -191,6 +191,9 @@ pub struct EvalPolicyArgs {
     /// With --live: the mode, overriding the config's (`lockstep`: deterministic, simulated time).
     #[arg(long, value_enum, requires = "live")]
     mode: Option<r3dp_settings::Mode>,
+    /// With --live: the iceoryx2 namespace, overriding the config's (two runs at once need two).
+    #[arg(long, requires = "live")]
+    namespace: Option<String>,
 }
 
 /// `r3dp eval policy`. Returns the exit code (2: bad flags or seeds).
@@ -201,6 +204,7 @@ pub fn eval_policy(a: EvalPolicyArgs) -> Result<i32> {
             a.episodes as u64,
             crate::up_cmd::LiveOverrides {
                 settings: r3dp_settings::Overrides {
+                    namespace: a.namespace.clone(),
                     mode: a.mode,
                     tau: a.tau,
                     n_action_steps: a.action_steps.map(|n| n as u32),
@@ -502,4 +506,40 @@ pub fn export(a: ExportArgs) -> Result<()> {
         info.train_seconds
     );
     Ok(())
+}
+
+#[derive(clap::Args)]
+pub struct CompareArgs {
+    /// The first run's episodes: a live run's `episodes.json` or `r3dp eval policy`'s
+    /// `eval_info.json`.
+    a: PathBuf,
+    /// The second run's, on the same seeds.
+    b: PathBuf,
+    /// Exit 1 unless every seed is in both runs with the same success and steps (a regression
+    /// guard: e.g. lockstep against in process).
+    #[arg(long)]
+    identical: bool,
+}
+
+/// `r3dp eval compare A B`: two runs' episodes paired by seed — agreement, the first difference and
+/// the exact McNemar test; exit 1 with `--identical` when they differ.
+pub fn eval_compare(a: CompareArgs) -> Result<i32> {
+    let read = |p: &Path| -> Result<Vec<r3dp_telemetry::episodes::EpisodeOutcome>> {
+        let text =
+            std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+        r3dp_telemetry::episodes::parse_outcomes(&text)
+            .map_err(|why| anyhow::anyhow!("{}: {why}", p.display()))
+    };
+    let (x, y) = (read(&a.a)?, read(&a.b)?);
+    let p = r3dp_telemetry::episodes::pair(&x, &y);
+    println!("{} vs {}: {p}", a.a.display(), a.b.display());
+    if p.n == 0 {
+        bail!(
+            "{} and {} share no seed: compare runs on the same seeds",
+            a.a.display(),
+            a.b.display()
+        );
+    }
+    let same = p.identical == p.n && p.unpaired == 0;
+    Ok(if a.identical && !same { 1 } else { 0 })
 }

@@ -1372,3 +1372,57 @@ fn every_mode_serves_exactly_the_features_the_afsc_core_computes() {
         );
     }
 }
+
+/// #43's must-show through the real processes: the shipped bundle in lockstep through the five
+/// services gives the in-process `r3dp eval policy` episodes, episode by episode — success and step
+/// count — because every path serves the AFSC core's features and draws the policy's noise from the
+/// episode seed and observation index (`noise_seed`, carried on the wire since schema v2). Two
+/// seeds nothing was decided on, the default's 4 executed steps and τ = 8; `r3dp eval compare
+/// --identical` is the check, so the command a user runs is the one tested.
+#[test]
+fn lockstep_through_the_services_gives_the_in_process_episodes() {
+    let _one = one_pipeline();
+    let ns = Namespace::unique("evallive");
+    let dir = std::env::temp_dir().join(format!("r3dp-evallive-{ns}"));
+    let (inproc, live) = (dir.join("in-process"), dir.join("lockstep"));
+    let common = ["--episodes", "2", "--seed-start", "990100", "--tau", "8"];
+    let run = |args: &[&str]| {
+        let out = Command::new(R3DP).args(args).output().unwrap();
+        let text = format!(
+            "{}{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        );
+        (out.status.code(), text)
+    };
+    let mut a = vec!["eval", "policy", "--checkpoint", BUNDLE, "--task", "pick-place"];
+    a.extend(common);
+    a.extend(["--action-steps", "4", "--gif-episodes", "0", "--out"]);
+    let inproc_s = inproc.to_str().unwrap();
+    a.push(inproc_s);
+    let (code, text) = run(&a);
+    assert_eq!(code, Some(0), "in process: {text}");
+    let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/default.toml");
+    let ns_s = ns.to_string();
+    let live_s = live.to_str().unwrap();
+    let mut b = vec!["eval", "policy", "--live", config, "--mode", "lockstep"];
+    b.extend(common);
+    b.extend(["--namespace", ns_s.as_str(), "--out", live_s]);
+    let (code, text) = run(&b);
+    assert_eq!(code, Some(0), "lockstep: {text}");
+    let eval_info = inproc.join("eval_info.json");
+    let episodes = live.join("episodes.json");
+    let (code, text) = run(&[
+        "eval",
+        "compare",
+        eval_info.to_str().unwrap(),
+        episodes.to_str().unwrap(),
+        "--identical",
+    ]);
+    let _ = std::fs::remove_dir_all(&dir);
+    assert_eq!(code, Some(0), "{text}");
+    assert!(
+        text.contains("2 seeds paired: 2 same outcome (2 identical"),
+        "{text}"
+    );
+}

@@ -10,8 +10,8 @@
 
 use r3dp_recording::{Recording, Schema, WIRE_ENCODING, Writer, foxglove};
 use r3dp_schemas::{
-    ActionChunkHeader, Delivery, FrameHeader, Namespace, PixelFormat, Stream, TensorHeader,
-    WireHeader,
+    ActionChunkHeader, Delivery, FrameHeader, Namespace, PixelFormat, Recorded, Stream,
+    TensorHeader, WireHeader,
 };
 use r3dp_transport::{PortOptions, ReadMode, Subscriber, Transport};
 use std::collections::BTreeMap;
@@ -432,9 +432,8 @@ impl Session {
             };
             let (frame, key, n) = match topic {
                 "/frames" => {
-                    let n = size_of::<FrameHeader>();
-                    let h: FrameHeader =
-                        read_header(&m.data, n).ok_or_else(|| bad("short".into()))?;
+                    let (h, n) =
+                        FrameHeader::from_recorded(&m.data).map_err(|e| bad(e.to_string()))?;
                     // Geometry is part of what must match; timing is not.
                     let mut g = bytemuck::bytes_of(&h.intrinsics).to_vec();
                     g.extend_from_slice(bytemuck::bytes_of(&h.extrinsics));
@@ -447,15 +446,13 @@ impl Session {
                     continue;
                 }
                 "/actions" => {
-                    let n = size_of::<ActionChunkHeader>();
-                    let h: ActionChunkHeader =
-                        read_header(&m.data, n).ok_or_else(|| bad("short".into()))?;
+                    let (h, n) = ActionChunkHeader::from_recorded(&m.data)
+                        .map_err(|e| bad(e.to_string()))?;
                     (h.obs_frame_id, 0, n)
                 }
                 _ => {
-                    let n = size_of::<TensorHeader>();
-                    let h: TensorHeader =
-                        read_header(&m.data, n).ok_or_else(|| bad("short".into()))?;
+                    let (h, n) =
+                        TensorHeader::from_recorded(&m.data).map_err(|e| bad(e.to_string()))?;
                     (h.source_frame_id, h.keyframe_id, n)
                 }
             };
@@ -477,10 +474,6 @@ impl Session {
     pub fn frame_count(&self) -> usize {
         self.rec.on("/frames").count()
     }
-}
-
-fn read_header<H: bytemuck::Pod>(data: &[u8], n: usize) -> Option<H> {
-    (data.len() >= n).then(|| bytemuck::pod_read_unaligned(&data[..n]))
 }
 
 #[derive(Debug, Clone)]
@@ -669,11 +662,12 @@ mod tests {
             ..Default::default()
         };
         for (id, (topic, values)) in (1u16..).zip(streams) {
-            let h = TensorHeader {
+            let mut h = TensorHeader {
                 source_frame_id: 3,
                 keyframe_id: 0,
                 ..Default::default()
             };
+            h.meta.schema_version = r3dp_schemas::SCHEMA_VERSION;
             let payload: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
             let mut data = bytemuck::bytes_of(&h).to_vec();
             if digests {
@@ -692,7 +686,7 @@ mod tests {
                         WIRE_ENCODING
                     }
                     .into(),
-                    schema_name: "r3dp.TensorHeader.v1".into(),
+                    schema_name: TensorHeader::wire_type_name().into(),
                     schema_encoding: String::new(),
                     schema_data: Vec::new(),
                     metadata: BTreeMap::new(),

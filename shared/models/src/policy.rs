@@ -28,6 +28,15 @@ use crate::resnet::{Normalization, ResNet18Gn};
 use crate::spatial_softmax::SpatialSoftmax;
 use crate::{Error, Result};
 use candle_core::Tensor;
+
+/// The DDIM noise seed of one observation: the `inference`-th of the episode of seed `episode_seed`.
+/// The one definition `r3dp eval policy` (in process) and the policy service (from the frame's
+/// `episode_seed` and `episode_frame`) both call, so a lockstep run draws the noise the in-process
+/// run draws and the two give the same episodes. Frame ids would not do: they depend on where the
+/// camera started and on its restarts.
+pub fn noise_seed(episode_seed: u64, inference: u64) -> u64 {
+    episode_seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ inference
+}
 use candle_nn::VarBuilder;
 
 /// The paper's policy defaults (R3DP training hyperparameters table): predict 8 steps from 1

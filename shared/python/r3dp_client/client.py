@@ -243,6 +243,9 @@ class FramePublisher:
             first_frame_id = ((monotonic_ns() >> 26) & 0xFFFFFFFF) * wire.GENERATION_FRAMES
         self.next_frame_id = first_frame_id
         self.episode_frame = 0
+        #: The frames' ``episode_seed`` (the policy draws its diffusion noise from it and the
+        #: frame's index in the episode); set by :meth:`new_episode`.
+        self.episode_seed = 0
         #: CLOCK_MONOTONIC time the last frame was handed over (its ``meta.t_send_ns``).
         self.last_t_send_ns = None
         self._seq = 0
@@ -290,10 +293,15 @@ class FramePublisher:
         self._publisher.update_connections()
         time.sleep(0.15)
 
-    def new_episode(self):
+    def new_episode(self, seed=0):
         """The next frame starts an episode (the key-frame schedule restarts; the pipeline waits
-        for the slow encoder's feature of that frame)."""
+        for the slow encoder's feature of that frame). ``seed`` names the episode: the policy's
+        diffusion noise is drawn from it and each frame's index in the episode, as
+        ``r3dp eval policy`` draws it for a simulator episode of that seed."""
+        if not isinstance(seed, int) or not 0 <= seed < 1 << 64:
+            raise FrameError(f"episode seed {seed!r}: expected an int in 0..2**64")
         self.episode_frame = 0
+        self.episode_seed = seed
 
     def _check(self, name, a, shape, kinds):
         if not isinstance(a, np.ndarray):
@@ -374,6 +382,7 @@ class FramePublisher:
         h.pixel_format = wire.PIXEL_FORMAT["rgb8_planar"]
         h.proprio_len = self.proprio_dim
         h.episode_frame = self.episode_frame
+        h.episode_seed = self.episode_seed
         # Geometry as one memmove per matrix block (row-major float64, as the header holds it).
         ctypes.memmove(ctypes.addressof(h.intrinsics), K.ctypes.data, K.nbytes)
         ctypes.memmove(ctypes.addressof(h.extrinsics), T_cw.ctypes.data, T_cw.nbytes)

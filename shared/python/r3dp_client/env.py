@@ -88,7 +88,8 @@ class PipelineEnv:
 
     def reset(self, seed=None):
         self.robot.reset(seed)
-        self.frames.new_episode()
+        # The episode's seed names its frames (the policy's noise is drawn from it).
+        self.frames.new_episode(0 if seed is None else seed)
         obs = self._observe_and_send()
         return obs, {"frame_id": self.last_frame}
 

@@ -10,7 +10,7 @@ from its own definitions (and checks in its own test), so the two languages cann
 import ctypes
 
 #: Version of the wire layout; part of every iceoryx2 type name.
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 MAX_VIEWS = 4
 MAX_STAGES = 8
 MAX_RANK = 6
@@ -55,7 +55,7 @@ class _Header(ctypes.Structure):
 class MsgMeta(_Header):
     """Transport bookkeeping, stamped on send; the first field of every header."""
 
-    _type_name = "r3dp.MsgMeta.v1"
+    _type_name = "r3dp.MsgMeta.v2"
     _fields_ = [
         ("schema_version", ctypes.c_uint32),
         ("header_bytes", ctypes.c_uint32),
@@ -70,11 +70,12 @@ class FrameHeader(_Header):
     multiple of 8 bytes, then ``proprio_len`` little-endian float32. ``intrinsics[v]`` is K (3×3,
     row-major) and ``extrinsics[v]`` is T_cw (4×4, world → camera, OpenCV axes)."""
 
-    _type_name = "r3dp.FrameHeader.v1"
+    _type_name = "r3dp.FrameHeader.v2"
     _fields_ = [
         ("meta", MsgMeta),
         ("frame_id", ctypes.c_uint64),
         ("t_capture_ns", ctypes.c_uint64),
+        ("episode_seed", ctypes.c_uint64),
         ("num_views", ctypes.c_uint32),
         ("height", ctypes.c_uint32),
         ("width", ctypes.c_uint32),
@@ -89,17 +90,20 @@ class FrameHeader(_Header):
 class TensorHeader(_Header):
     """A feature tensor (S3DF, R3DF, fused embedding): ``shape[:rank]`` elements of ``dtype``."""
 
-    _type_name = "r3dp.TensorHeader.v1"
+    _type_name = "r3dp.TensorHeader.v2"
     _fields_ = [
         ("meta", MsgMeta),
         ("source_frame_id", ctypes.c_uint64),
         ("keyframe_id", ctypes.c_uint64),
         ("t_capture_ns", ctypes.c_uint64),
+        ("episode_seed", ctypes.c_uint64),
         ("stage_done_ns", ctypes.c_uint64 * MAX_STAGES),
         ("kind", ctypes.c_uint32),
         ("dtype", ctypes.c_uint32),
         ("rank", ctypes.c_uint32),
         ("num_taps", ctypes.c_uint32),
+        ("episode_frame", ctypes.c_uint32),
+        ("reserved", ctypes.c_uint32),
         ("shape", ctypes.c_uint32 * MAX_RANK),
         ("taps", ctypes.c_uint32 * MAX_TAPS),
     ]
@@ -109,7 +113,7 @@ class ActionChunkHeader(_Header):
     """An action chunk: ``horizon × action_dim`` float32, step-major; step k is due at
     ``t_obs_ns + k·dt_ns`` (CLOCK_MONOTONIC)."""
 
-    _type_name = "r3dp.ActionChunkHeader.v1"
+    _type_name = "r3dp.ActionChunkHeader.v2"
     _fields_ = [
         ("meta", MsgMeta),
         ("obs_frame_id", ctypes.c_uint64),

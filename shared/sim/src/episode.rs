@@ -19,7 +19,7 @@
 use crate::world::{ACTION_PER_ARM, World};
 use crate::{ACTION_DIM, Env, EnvConfig, Error, Expert, PROPRIO_DIM, Task};
 use r3dp_recording::{Recording, Schema, WIRE_ENCODING, Writer, foxglove};
-use r3dp_schemas::{FrameHeader, WireHeader};
+use r3dp_schemas::{FrameHeader, Recorded, WireHeader};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::collections::BTreeMap;
@@ -34,7 +34,7 @@ pub const DEPTH_UNIT_M: f32 = 1e-4;
 const META: &str = "r3dp.episode";
 const FORMAT: &str = "1";
 
-const FRAME_LAYOUT: &str = "r3dp.FrameHeader.v1 (872 bytes, #[repr(C)], little-endian; see \
+const FRAME_LAYOUT: &str = "r3dp.FrameHeader.v2 (880 bytes, #[repr(C)], little-endian; see \
 schemas/src/frame.rs) followed by its payload: num_views planar RGB8 images [3,H,W], zero padding \
 to 8 bytes, proprio_len f32";
 const DEPTH_LAYOUT: &str = "u16 little-endian [num_views, H, W]: camera-frame depth in units of 0.1 mm \
@@ -361,23 +361,25 @@ pub fn decode_frame(
     index: usize,
     data: &[u8],
 ) -> Result<(FrameHeader, Vec<u8>), Error> {
-    let n = size_of::<FrameHeader>();
-    if data.len() < n {
-        return Err(Error::NotAnEpisode {
-            path: path.to_owned(),
-            why: format!(
-                "frame message {index} has {} bytes, less than a frame header",
-                data.len()
-            ),
-        });
-    }
-    let h: FrameHeader = bytemuck::pod_read_unaligned(&data[..n]);
+    let (h, n) = FrameHeader::from_recorded(data).map_err(|e| Error::NotAnEpisode {
+        path: path.to_owned(),
+        why: format!("frame message {index}: {e}"),
+    })?;
     h.validate_with_payload(data.len() - n)
         .map_err(|e| Error::NotAnEpisode {
             path: path.to_owned(),
             why: format!("frame message {index}: {e}"),
         })?;
     Ok((h, data[n..].to_vec()))
+}
+
+/// The metadata of an episode file (`rec` read from `path`): its task, seed, size, ….
+pub fn meta_of(path: &Path, rec: &Recording) -> Result<EpisodeMeta, Error> {
+    let m = rec.metadata.get(META).ok_or_else(|| Error::NotAnEpisode {
+        path: path.to_owned(),
+        why: format!("no {META:?} metadata record"),
+    })?;
+    EpisodeMeta::from_map(path, m)
 }
 
 /// Whether a recording is an episode file (`r3dp record`: one episode, frame ids from 0) rather than

@@ -185,6 +185,7 @@ impl Env {
         let mut h = FrameHeader {
             frame_id,
             t_capture_ns,
+            episode_seed: self.seed,
             num_views: self.cameras.len() as u32,
             height: self.config.height,
             width: self.config.width,

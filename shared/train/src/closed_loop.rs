@@ -204,7 +204,7 @@ fn episode(
             Some(o) => Some(o.next(&full_images(&rgb, v, ch, cw)?)?),
             None => None,
         };
-        let noise = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ inferences;
+        let noise = r3dp_models::policy::noise_seed(seed, inferences);
         let chunk = net.act(&obs, feat.as_ref(), noise)?;
         inferences += 1;
         for (k, a) in chunk

@@ -108,6 +108,7 @@ pub fn wire_description() -> String {
         field!(FrameHeader, meta),
         field!(FrameHeader, frame_id),
         field!(FrameHeader, t_capture_ns),
+        field!(FrameHeader, episode_seed),
         field!(FrameHeader, num_views),
         field!(FrameHeader, height),
         field!(FrameHeader, width),
@@ -122,11 +123,14 @@ pub fn wire_description() -> String {
         field!(TensorHeader, source_frame_id),
         field!(TensorHeader, keyframe_id),
         field!(TensorHeader, t_capture_ns),
+        field!(TensorHeader, episode_seed),
         field!(TensorHeader, stage_done_ns),
         field!(TensorHeader, kind),
         field!(TensorHeader, dtype),
         field!(TensorHeader, rank),
         field!(TensorHeader, num_taps),
+        field!(TensorHeader, episode_frame),
+        field!(TensorHeader, reserved),
         field!(TensorHeader, shape),
         field!(TensorHeader, taps),
     ]);
@@ -324,12 +328,12 @@ mod tests {
     fn the_description_carries_every_field_at_its_pinned_offset() {
         let v: Value = serde_json::from_str(&wire_description()).unwrap();
         let frame = &v["headers"]["FrameHeader"];
-        assert_eq!(frame["size"], 872);
-        assert_eq!(frame["type_name"], "r3dp.FrameHeader.v1");
+        assert_eq!(frame["size"], 880);
+        assert_eq!(frame["type_name"], "r3dp.FrameHeader.v2");
         let fields = frame["fields"].as_array().unwrap();
-        assert_eq!(fields.len(), 11);
+        assert_eq!(fields.len(), 12);
         let ext = fields.iter().find(|f| f["name"] == "extrinsics").unwrap();
-        assert_eq!(ext["offset"], 360);
+        assert_eq!(ext["offset"], 368);
         assert_eq!(ext["shape"], json!([4, 16]));
         assert_eq!(v["payload_element"]["align"], 64);
         assert_eq!(v["streams"][0]["name"], "frames");

@@ -7,6 +7,7 @@
 //! [`replay`] (MCAP recordings) and [`synthetic`] (a moving pattern for tests). With an
 //! [`external`] source another process publishes the frames and the camera node only watches.
 
+pub mod executor;
 pub mod external;
 pub mod replay;
 pub mod sim;
@@ -18,6 +19,7 @@ use anyhow::{Result, ensure};
 use r3dp_schemas::{ActionChunkHeader, FrameHeader, PixelFormat, Stage, Stream, clock};
 use r3dp_settings::{Execution, Mode, Pipeline, Source};
 use r3dp_transport::{PortOptions, ReadMode, Subscriber, Transport, pattern, shutdown};
+use executor::{Arrival, Executor};
 use sim::{Due, SimSource};
 use std::hash::Hasher;
 use std::time::{Duration, Instant};
@@ -39,59 +41,6 @@ pub struct CameraArgs {
     /// config's `inputs`.
     #[arg(long)]
     pub wait_subscribers: Option<usize>,
-}
-
-/// Counts the chunks' steps against the clock in use: a step already due when its chunk arrives is
-/// stale. On simulated time the world waits for the chunk, so only step 0 — due at the observation
-/// itself — is ever stale.
-#[derive(Default)]
-struct Executor {
-    executed: u64,
-    stale: u64,
-    chunks: u64,
-    /// Frames of this start a chunk answered (each counted once, in the order they come — a chunk
-    /// older than the newest answered counts as none; chunks of an earlier start's frames are not
-    /// counted), so `sent − answered` frames never got one.
-    answered: u64,
-    /// This start's first frame id, and the newest frame a chunk answered.
-    first: u64,
-    newest: Option<u64>,
-    /// Chunk execution: the steps of each chunk that are executed (`n_action_steps`).
-    chunk_steps: Option<u32>,
-}
-
-impl Executor {
-    /// Executes chunk `h`, frames below `sent` having been published.
-    fn execute(
-        &mut self,
-        h: &ActionChunkHeader,
-        sent: u64,
-        sim_frame: Option<u64>,
-        lat: &mut Monitor,
-    ) {
-        let now = clock::monotonic_ns();
-        lat.record_ns("action_latency", now.saturating_sub(h.t_obs_ns));
-        let span = self.chunk_steps.map_or(h.horizon, |n| n.min(h.horizon));
-        let late = match (self.chunk_steps, sim_frame) {
-            // Chunk execution on simulated time: the world waited for the chunk.
-            (Some(_), Some(_)) => 0,
-            // Receding: the next transition leads to frame `f + 1` and applies step `f + 1 − obs`.
-            (None, Some(f)) => (f + 1).saturating_sub(h.obs_frame_id).min(u64::from(span)),
-            // The wall clock.
-            (_, None) => wire::stale_steps(h, now, self.chunk_steps),
-        };
-        self.stale += late;
-        self.executed += u64::from(span) - late;
-        self.chunks += 1;
-        // Only this start's frames: a late chunk of an earlier start (ids beyond ours when it ran
-        // without a generation) would otherwise mask every chunk after it.
-        if (self.first..sent).contains(&h.obs_frame_id)
-            && self.newest.is_none_or(|n| h.obs_frame_id > n)
-        {
-            self.answered += 1;
-            self.newest = Some(h.obs_frame_id);
-        }
-    }
 }
 
 /// The action chunks coming back, executed as they arrive.
@@ -118,8 +67,14 @@ impl Chunks {
             None => self.actions.try_next()?,
         };
         let Some(c) = got else { return Ok(false) };
-        let sim_frame = self.simulated.then(|| id.saturating_sub(1));
-        self.exec.execute(c.header(), id, sim_frame, lat);
+        let now = clock::monotonic_ns();
+        lat.record_ns("action_latency", now.saturating_sub(c.header().t_obs_ns));
+        let at = if self.simulated {
+            Arrival::Frame(id.saturating_sub(1))
+        } else {
+            Arrival::WallNs(now)
+        };
+        self.exec.execute(c.header(), id, at);
         source.offer(c.header(), c.payload(), lat);
         self.newest = self.newest.max(Some(c.header().obs_frame_id));
         Ok(true)
@@ -262,18 +217,14 @@ pub fn run(a: CameraArgs) -> Result<()> {
     // restart never looks like old frames downstream; `id - first` counts this start's frames.
     let first = r3dp_schemas::first_frame_id(s.generation);
     let mut id = first;
+    // Chunk execution steps the simulator; other sources publish their frames as they come.
+    let chunked = p.execution == Execution::Chunk && matches!(source, FrameSource::Sim(_));
     let mut chunks = Chunks {
         actions,
-        exec: Executor {
-            first,
-            ..Executor::default()
-        },
+        exec: Executor::new(first, chunked.then_some(p.n_action_steps)),
         newest: None,
         simulated,
     };
-    // Chunk execution steps the simulator; other sources publish their frames as they come.
-    let chunked = p.execution == Execution::Chunk && matches!(source, FrameSource::Sim(_));
-    chunks.exec.chunk_steps = chunked.then_some(p.n_action_steps);
     // Control periods stepped so far (chunk execution paces them, not the frames).
     let mut periods = 0u64;
     ensure!(

@@ -42,14 +42,18 @@ impl ReplaySource {
     fn load(&mut self, file: usize, p: &Pipeline) -> Result<()> {
         let path = &self.files[file];
         let rec = r3dp_recording::Recording::read(path)?;
-        // An episode file is one episode (its headers predate the episode counter); a session's
-        // frames keep the counters the live camera stamped.
-        let episode = r3dp_sim::episode::is_episode(&rec);
+        // An episode file is one episode (its headers predate the episode counter; the seed is in
+        // its metadata, which files of schema v1 lack in their headers); a session's frames keep
+        // the counters the live camera stamped.
+        let episode = r3dp_sim::episode::is_episode(&rec)
+            .then(|| r3dp_sim::episode::meta_of(path, &rec).map(|m| m.seed))
+            .transpose()?;
         let mut frames = Vec::new();
         for (i, m) in rec.on("/frames").enumerate() {
             let (mut h, payload) = r3dp_sim::episode::decode_frame(path, i, &m.data)?;
-            if episode {
+            if let Some(seed) = episode {
                 h.episode_frame = i as u32;
+                h.episode_seed = seed;
             }
             ensure!(
                 (h.num_views, h.height, h.width, h.proprio_len)
