@@ -5,7 +5,8 @@
 # machine: `r3dp eval policy --live configs/default.toml` (the shipped R3DP pick-place bundle, chunk
 # execution, 4 executed steps) for EPISODES simulator episodes per cell from SEED. Prints one
 # markdown row per cell from the run's HDR histograms (summary.txt): capture → fused mean / p50 /
-# p99, the fast encoder's R3DF alone, the success of those episodes.
+# p99, the fast encoder's R3DF alone, the success of those episodes. Inline at τ = 1 runs the
+# DP+VGGT+MVFF bundle (VGGT on every frame is that variant).
 # usage: perf/capture_to_fused.sh [EPISODES] [SEED]   (default 10 episodes from seed 919500)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -18,8 +19,14 @@ echo "|---|---|---|---|---|---|---|---|---|"
 for mode in realtime inline; do
     for tau in 1 2 4 8 16; do
         out="runs/capture-to-fused/$mode-tau$tau"
-        rm -rf "$out"
-        "$B" eval policy --live configs/default.toml --mode "$mode" --tau "$tau" \
+        rm -rf "$out"; mkdir -p "$(dirname "$out")"
+        # Inline at τ = 1 is VGGT on every frame, no TFPNet: the DP+VGGT+MVFF variant, whose bundle
+        # the naive row runs (the R3DP bundle refuses it).
+        bundle=()
+        if [ "$mode" = inline ] && [ "$tau" = 1 ]; then
+            bundle=(--checkpoint checkpoints/policy-dp-vggt-mvff-pick-place.safetensors)
+        fi
+        "$B" eval policy --live configs/default.toml --mode "$mode" --tau "$tau" "${bundle[@]}" \
             --episodes "$episodes" --seed-start "$seed" --namespace "c2f-$mode-$tau-$$" \
             --out "$out" > "$out.log" 2>&1 || { echo "| $mode | $tau | failed: see $out.log |"; continue; }
         # summary.txt columns: stage unit count p50 p90 p99 p99.9 max mean (value and unit each).
