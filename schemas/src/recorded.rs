@@ -191,17 +191,31 @@ mod tests {
         };
         old.intrinsics[1][4] = 1.5;
         old.extrinsics[1][15] = 1.0;
-        assert_eq!(size_of::<FrameHeaderV1>(), 872, "the v1 layout as it was pinned");
+        assert_eq!(
+            size_of::<FrameHeaderV1>(),
+            872,
+            "the v1 layout as it was pinned"
+        );
         let data = bytes_with_payload(&old, &[1, 2, 3]);
         let (h, n) = FrameHeader::from_recorded(&data).unwrap();
         assert_eq!(n, 872);
         assert_eq!(&data[n..], &[1, 2, 3]);
         assert_eq!(h.meta.schema_version, SCHEMA_VERSION);
         assert_eq!(h.meta.header_bytes as usize, size_of::<FrameHeader>());
-        assert_eq!((h.meta.seq, h.meta.payload_bytes, h.meta.t_send_ns), (4, 76, 77));
+        assert_eq!(
+            (h.meta.seq, h.meta.payload_bytes, h.meta.t_send_ns),
+            (4, 76, 77)
+        );
         assert_eq!((h.frame_id, h.t_capture_ns, h.episode_seed), (5, 66, 0));
         assert_eq!(
-            (h.num_views, h.height, h.width, h.pixel_format, h.proprio_len, h.episode_frame),
+            (
+                h.num_views,
+                h.height,
+                h.width,
+                h.pixel_format,
+                h.proprio_len,
+                h.episode_frame
+            ),
             (2, 3, 4, PixelFormat::Rgb8 as u32, 1, 2)
         );
         assert_eq!((h.intrinsics[1][4], h.extrinsics[1][15]), (1.5, 1.0));
@@ -225,11 +239,21 @@ mod tests {
         old.num_taps = 1;
         old.shape[..2].copy_from_slice(&[3, 5]);
         old.taps[0] = 4;
-        assert_eq!(size_of::<TensorHeaderV1>(), 192, "the v1 layout as it was pinned");
+        assert_eq!(
+            size_of::<TensorHeaderV1>(),
+            192,
+            "the v1 layout as it was pinned"
+        );
         let (h, n) = TensorHeader::from_recorded(&bytes_with_payload(&old, &[0; 60])).unwrap();
         assert_eq!(n, 192);
-        assert_eq!((h.source_frame_id, h.keyframe_id, h.t_capture_ns), (12, 8, 3));
-        assert_eq!((h.stage_done_ns[2], h.dims(), h.tap_ids()), (99, &[3, 5][..], &[4][..]));
+        assert_eq!(
+            (h.source_frame_id, h.keyframe_id, h.t_capture_ns),
+            (12, 8, 3)
+        );
+        assert_eq!(
+            (h.stage_done_ns[2], h.dims(), h.tap_ids()),
+            (99, &[3, 5][..], &[4][..])
+        );
         assert_eq!((h.episode_seed, h.episode_frame), (0, 0));
         assert!(h.validate_with_payload(60).is_ok());
     }

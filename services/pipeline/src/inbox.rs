@@ -132,7 +132,10 @@ mod tests {
     #[test]
     fn a_rejected_frame_s_r3df_is_skipped_once() {
         let mut b = Inbox::new(4);
-        assert_eq!(b.admit(5, Err::<&str, _>("NaN proprio")), Err("NaN proprio"));
+        assert_eq!(
+            b.admit(5, Err::<&str, _>("NaN proprio")),
+            Err("NaN proprio")
+        );
         assert!(b.seen(5));
         assert_eq!(b.take(5), Take::Rejected);
         // Counted once, as the rejection: a second R3DF of it is an unmatched one.

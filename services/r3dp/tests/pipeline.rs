@@ -1395,7 +1395,14 @@ fn lockstep_through_the_services_gives_the_in_process_episodes() {
         );
         (out.status.code(), text)
     };
-    let mut a = vec!["eval", "policy", "--checkpoint", BUNDLE, "--task", "pick-place"];
+    let mut a = vec![
+        "eval",
+        "policy",
+        "--checkpoint",
+        BUNDLE,
+        "--task",
+        "pick-place",
+    ];
     a.extend(common);
     a.extend(["--action-steps", "4", "--gif-episodes", "0", "--out"]);
     let inproc_s = inproc.to_str().unwrap();

@@ -285,17 +285,39 @@ mod tests {
 
     #[test]
     fn runs_pair_by_seed_and_name_their_first_difference() {
-        let a = [ep(1, true, 20), ep(2, false, 120), ep(3, true, 30), ep(9, true, 5)];
-        let b = [ep(3, true, 31), ep(2, true, 60), ep(1, true, 20), ep(4, true, 9)];
+        let a = [
+            ep(1, true, 20),
+            ep(2, false, 120),
+            ep(3, true, 30),
+            ep(9, true, 5),
+        ];
+        let b = [
+            ep(3, true, 31),
+            ep(2, true, 60),
+            ep(1, true, 20),
+            ep(4, true, 9),
+        ];
         let p = pair(&a, &b);
         assert_eq!((p.n, p.same_outcome, p.identical), (3, 2, 1));
-        assert_eq!((p.only_a, p.only_b, p.solved, p.unpaired), (0, 1, (2, 3), 2));
-        assert_eq!(p.first_difference, Some((ep(2, false, 120), ep(2, true, 60))));
+        assert_eq!(
+            (p.only_a, p.only_b, p.solved, p.unpaired),
+            (0, 1, (2, 3), 2)
+        );
+        assert_eq!(
+            p.first_difference,
+            Some((ep(2, false, 120), ep(2, true, 60)))
+        );
         let line = p.to_string();
-        assert!(line.starts_with("3 seeds paired: 2 same outcome (1 identical"), "{line}");
+        assert!(
+            line.starts_with("3 seeds paired: 2 same outcome (1 identical"),
+            "{line}"
+        );
         assert!(line.contains("first difference: seed 2 (failed in 120 steps vs solved in 60"));
         let same = pair(&a, &a);
-        assert_eq!((same.identical, same.p, same.first_difference), (4, 1.0, None));
+        assert_eq!(
+            (same.identical, same.p, same.first_difference),
+            (4, 1.0, None)
+        );
     }
 
     #[test]
@@ -308,4 +330,3 @@ mod tests {
         assert!(parse_outcomes("[1]").is_err());
     }
 }
-

@@ -120,21 +120,36 @@ mod tests {
     fn on_simulated_time_chunk_execution_never_skips_a_step() {
         let mut e = Executor::new(0, Some(8));
         // However late the chunk of frame 3 comes (frame 9 already out), the world waited for it.
-        assert_eq!(e.execute(&chunk(3, 0), 10, Arrival::Frame(9)), done(8, 0, true));
+        assert_eq!(
+            e.execute(&chunk(3, 0), 10, Arrival::Frame(9)),
+            done(8, 0, true)
+        );
         // More steps than the horizon: only the horizon runs.
         let mut e = Executor::new(0, Some(32));
-        assert_eq!(e.execute(&chunk(0, 0), 1, Arrival::Frame(0)), done(16, 0, true));
+        assert_eq!(
+            e.execute(&chunk(0, 0), 1, Arrival::Frame(0)),
+            done(16, 0, true)
+        );
     }
 
     #[test]
     fn receding_on_simulated_time_skips_the_steps_before_the_next_frame() {
         let mut e = Executor::new(0, None);
         // On time (frame 5 is the newest, its own chunk): step 0 belongs to the past transition.
-        assert_eq!(e.execute(&chunk(5, 0), 6, Arrival::Frame(5)), done(15, 1, true));
+        assert_eq!(
+            e.execute(&chunk(5, 0), 6, Arrival::Frame(5)),
+            done(15, 1, true)
+        );
         // Two frames late: steps 0..=2 are due before frame 8.
-        assert_eq!(e.execute(&chunk(6, 0), 9, Arrival::Frame(8)), done(13, 3, true));
+        assert_eq!(
+            e.execute(&chunk(6, 0), 9, Arrival::Frame(8)),
+            done(13, 3, true)
+        );
         // Later than the whole horizon: everything is stale.
-        assert_eq!(e.execute(&chunk(7, 0), 40, Arrival::Frame(39)), done(0, 16, true));
+        assert_eq!(
+            e.execute(&chunk(7, 0), 40, Arrival::Frame(39)),
+            done(0, 16, true)
+        );
         assert_eq!((e.executed, e.stale, e.chunks), (28, 20, 3));
     }
 
@@ -142,11 +157,20 @@ mod tests {
     fn on_the_wall_clock_a_step_is_stale_once_due() {
         let mut e = Executor::new(0, None);
         // 250 ns after the observation with dt 100: steps 0, 1, 2 are past.
-        assert_eq!(e.execute(&chunk(0, 1000), 1, Arrival::WallNs(1250)), done(13, 3, true));
+        assert_eq!(
+            e.execute(&chunk(0, 1000), 1, Arrival::WallNs(1250)),
+            done(13, 3, true)
+        );
         // Chunk execution: step k drives the period after t_obs + k·dt, stale once (k+1)·dt passed.
         let mut e = Executor::new(0, Some(4));
-        assert_eq!(e.execute(&chunk(0, 1000), 1, Arrival::WallNs(1250)), done(2, 2, true));
-        assert_eq!(e.execute(&chunk(1, 1000), 2, Arrival::WallNs(900)), done(4, 0, true));
+        assert_eq!(
+            e.execute(&chunk(0, 1000), 1, Arrival::WallNs(1250)),
+            done(2, 2, true)
+        );
+        assert_eq!(
+            e.execute(&chunk(1, 1000), 2, Arrival::WallNs(900)),
+            done(4, 0, true)
+        );
     }
 
     #[test]
