@@ -1386,8 +1386,15 @@ fn lockstep_through_the_services_gives_the_in_process_episodes() {
     let dir = std::env::temp_dir().join(format!("r3dp-evallive-{ns}"));
     let (inproc, live) = (dir.join("in-process"), dir.join("lockstep"));
     let common = ["--episodes", "2", "--seed-start", "990100", "--tau", "8"];
+    // From the repository root, as a user runs them (the shipped policy names its teacher and TFPNet
+    // by paths relative to it).
+    let root = concat!(env!("CARGO_MANIFEST_DIR"), "/../..");
     let run = |args: &[&str]| {
-        let out = Command::new(R3DP).args(args).output().unwrap();
+        let out = Command::new(R3DP)
+            .current_dir(root)
+            .args(args)
+            .output()
+            .unwrap();
         let text = format!(
             "{}{}",
             String::from_utf8_lossy(&out.stdout),
