@@ -221,8 +221,8 @@ fn opening_a_stream_with_another_header_type_fails_naming_both() {
     let out = peer(&ns, &["open", "--header", "tensor"]).output().unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(2), "stderr: {stderr}");
-    assert!(stderr.contains("r3dp.FrameHeader.v1"), "{stderr}");
-    assert!(stderr.contains("r3dp.TensorHeader.v1"), "{stderr}");
+    assert!(stderr.contains(FrameHeader::wire_type_name()), "{stderr}");
+    assert!(stderr.contains(TensorHeader::wire_type_name()), "{stderr}");
     assert!(!stderr.contains("panicked"), "{stderr}");
     // The right header opens fine.
     let ok = peer(&ns, &["open", "--header", "frame"]).output().unwrap();
@@ -233,10 +233,10 @@ fn opening_a_stream_with_another_header_type_fails_naming_both() {
     );
 }
 
-/// The frame header as a future schema version would name it: same layout, other version.
+/// The frame header as a future schema version would name it: another version (and layout).
 #[derive(Debug, Clone, Copy, Default, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
 #[repr(C)]
-#[type_name("r3dp.FrameHeader.v2")]
+#[type_name("r3dp.FrameHeader.v999")]
 struct FrameHeaderV2 {
     meta: MsgMeta,
 }
@@ -267,12 +267,12 @@ fn opening_a_stream_of_another_schema_version_fails_naming_both() {
         PortOptions::default(),
     ) {
         Err(e) => e,
-        Ok(_) => panic!("v2 subscriber opened a v1 stream"),
+        Ok(_) => panic!("a v999 subscriber opened the current version's stream"),
     };
     assert!(matches!(err, Error::HeaderMismatch { .. }), "{err:?}");
     let msg = err.to_string();
     assert!(
-        msg.contains("r3dp.FrameHeader.v1") && msg.contains("r3dp.FrameHeader.v2"),
+        msg.contains(FrameHeader::wire_type_name()) && msg.contains("r3dp.FrameHeader.v999"),
         "{msg}"
     );
 }
