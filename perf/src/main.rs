@@ -10,6 +10,7 @@
 
 mod afsc;
 mod common;
+mod dpt_grad;
 mod faults;
 mod memory;
 mod models;
@@ -63,6 +64,9 @@ enum Cmd {
     Sim(sim::Args),
     /// The AFSC core's late rebase: replay against the shortest form, against the in-process chain.
     Afsc(afsc::Args),
+    /// The DPT head's gradients, ours and PyTorch's in f32 and f64, against PyTorch f64 on the
+    /// official head (`perf/pytorch/dpt_grad.py`; never in CI).
+    DptGrad(dpt_grad::Args),
     /// One training step of each network the trainers run, candle's autograd kernels vs r3dp-nn's,
     /// at 1 and 2 threads: forward/backward/optimizer, samples/s, GFLOP/s, per layer type.
     TrainStep(train_step::Args),
@@ -104,6 +108,7 @@ fn main() {
         Cmd::Peer(a) => peer::run(a),
         Cmd::Vggt(a) => vggt::run(a),
         Cmd::TrainStep(a) => train_step::run(a),
+        Cmd::DptGrad(a) => dpt_grad::run(a),
         Cmd::Sim(a) => sim::run(a),
         Cmd::Afsc(a) => afsc::run(a),
         Cmd::Pipeline(a) => pipeline::run(a),

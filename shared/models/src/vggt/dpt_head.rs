@@ -441,3 +441,106 @@ impl DptHead {
         Ok(out)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device, Var};
+    use candle_nn::VarMap;
+    use r3dp_nn::gradcheck;
+    use std::collections::BTreeMap;
+
+    /// The head's parameter and input gradients against central differences in f64 at the
+    /// teacher's configuration (`cpu_small`: 2C = 256, 32 features, out channels 16/32/64/64) on
+    /// its real patch grid 9×16 (126×224) with its taps 1, 3, 5, 7, and on an odd grid with two
+    /// taps reading one layer (the tiny test model's `[0, 1, 2, 2]`, where one tensor's gradient
+    /// is the sum over both uses). Every parameter tensor is checked (3 positions each), the
+    /// shared LayerNorm, the transposed convs ×4 and ×2, the stride-2 conv, every RefineNet conv
+    /// and the output convs among them; depth and confidence both enter the loss.
+    ///
+    /// The issue behind this test (#44) saw 1e-3–6.3e-3 relative differences from PyTorch's f32
+    /// autograd all through this head. In f64 the head's gradients equal PyTorch's f64 ones to
+    /// 1.8e-8 (`r3dp-perf dpt-grad`); the f32 differences come from ReLU kinks, where f32 rounding
+    /// of a pre-activation within ~1e-8 of zero picks the other side (see `perf/RESULTS.md`).
+    #[test]
+    fn dpt_head_gradients_match_finite_differences_at_the_teachers_grid_and_taps() {
+        let cases: [(&str, [usize; 4], (usize, usize)); 2] = [
+            ("teacher 9×16, taps 1,3,5,7", [1, 3, 5, 7], (9, 16)),
+            ("odd 5×7, taps 0,1,2,2", [0, 1, 2, 2], (5, 7)),
+        ];
+        for (name, taps, (gh, gw)) in cases {
+            let cfg = Config {
+                dpt_taps: taps,
+                ..Config::cpu_small()
+            };
+            let vm = VarMap::new();
+            let vb = r3dp_nn::seeded_vars(11, &vm, DType::F64, &Device::Cpu).pp("depth_head");
+            let head = DptHead::new(&cfg, vb).unwrap();
+            // LayerNorm starts at weight 1, bias 0: move it off that point so its gradient is
+            // checked where a trained head is.
+            for (k, v) in vm.data().lock().unwrap().iter() {
+                if k.starts_with("depth_head.norm.") {
+                    let n = v.elem_count();
+                    let jitter = gradcheck::randn_f64(k.len() as u64, &[n]);
+                    v.set(&(v.as_tensor() + (jitter * 0.3).unwrap()).unwrap())
+                        .unwrap();
+                }
+            }
+            let (h, w) = (gh * PATCH, gw * PATCH);
+            let mut layer_ids: Vec<usize> = taps.to_vec();
+            layer_ids.dedup();
+            let layers: Vec<Var> = layer_ids
+                .iter()
+                .map(|&l| {
+                    gradcheck::randn_var_f64(
+                        100 + l as u64,
+                        &[1, PATCH_START_IDX + gh * gw, 2 * cfg.embed_dim],
+                    )
+                })
+                .collect();
+            let mut params: Vec<(String, Var)> = vm
+                .data()
+                .lock()
+                .unwrap()
+                .iter()
+                .map(|(k, v)| (k.clone(), v.clone()))
+                .collect();
+            params.sort_by(|a, b| a.0.cmp(&b.0));
+            let mut inputs: Vec<Var> = layers.clone();
+            inputs.extend(params.iter().map(|(_, v)| v.clone()));
+            let n_layers = layers.len();
+            let dino = Tensor::zeros((1, 1, 1), DType::F64, &Device::Cpu).unwrap();
+            let f = |t: &[Tensor]| -> candle_core::Result<Tensor> {
+                let tokens = AggregatorOutput {
+                    layers: layer_ids
+                        .iter()
+                        .zip(&t[..n_layers])
+                        .map(|(&l, x)| (l, x.clone()))
+                        .collect::<BTreeMap<_, _>>(),
+                    dino_patch_tokens: dino.clone(),
+                    grid: (gh, gw),
+                };
+                let (depth, conf) = head
+                    .forward(&tokens, h, w)
+                    .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+                Tensor::cat(&[depth.flatten_all()?, conf.flatten_all()?], 0)
+            };
+            let rep = gradcheck::check(f, &inputs, 3).unwrap();
+            let worst = if rep.worst.0 < n_layers {
+                format!("layer {}", layer_ids[rep.worst.0])
+            } else {
+                params[rep.worst.0 - n_layers].0.clone()
+            };
+            eprintln!("{name}: {rep:?} (worst: {worst})");
+            // 1e-4: the #44 report's differences were 1e-3 to 6.3e-3; a wrong backward is off by
+            // O(1). (Measured: 3.3e-5 at the teacher's grid, with no position left at a kink.)
+            assert!(
+                rep.max_rel_err < 1e-4,
+                "{name}: {rep:?}, worst at {worst} index {}",
+                rep.worst.1
+            );
+            // Positions left out at a ReLU kink are rare; many would make the check vacuous.
+            assert!(rep.kinks * 20 <= rep.checked, "{name}: {rep:?}");
+        }
+    }
+}

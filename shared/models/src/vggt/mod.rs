@@ -643,9 +643,11 @@ mod tests {
                 Tensor::cat(&[p.flatten_all()?, c.flatten_all()?], 0)
             };
             let rep = r3dp_nn::gradcheck::check(f, std::slice::from_ref(&x), 10).unwrap();
-            // 2e-3, not 1e-5: the difference quotient straddles the ReLU kinks of the DPT's
-            // residual units at some positions; a wrong backward is off by O(1).
-            assert!(rep.max_rel_err < 2e-3, "grid {gh}×{gw}: {rep:?}");
+            // Positions whose difference quotient straddles a ReLU kink of the DPT's residual
+            // units are retried with smaller steps or left out (`rep.kinks`); a wrong backward
+            // is off by O(1). (This was 2e-3 before the check handled kinks.)
+            assert!(rep.max_rel_err < 1e-4, "grid {gh}×{gw}: {rep:?}");
+            assert!(rep.kinks * 5 <= rep.checked, "grid {gh}×{gw}: {rep:?}");
             let out = net.forward_with_points(x.as_tensor(), &[]).unwrap();
             let g = out
                 .points
