@@ -101,6 +101,7 @@ fn summary(files: &[std::path::PathBuf]) -> Result<()> {
 }
 
 fn main() {
+    r3dp_nn::retain_freed_memory();
     r3dp_telemetry::init("r3dp-perf", r3dp_telemetry::LogFormat::from_env());
     let result: Result<()> = match Args::parse().cmd {
         Cmd::Transport(a) => transport::run(a),

@@ -13,6 +13,7 @@ use r3dp_models::conditional_unet1d::{self, ConditionalUnet1d};
 use r3dp_models::resnet::{Normalization, ResNet18Gn};
 use r3dp_models::{mvff, tfpnet, vggt};
 use r3dp_nn::Kernels;
+use r3dp_nn::conv::GradInput;
 use r3dp_telemetry::{Histograms, Summary, write_atomic};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -32,6 +33,10 @@ pub struct Args {
     /// Only these cases (substring match); default all.
     #[arg(long)]
     only: Option<String>,
+    /// Kernel sets to run, of `candle` (candle's autograd, before #14), `r3dp-col2im` (r3dp-nn
+    /// with the col2im conv input gradient, before #44) and `r3dp` (r3dp-nn as it trains now).
+    #[arg(long, value_delimiter = ',', default_value = "candle,r3dp-col2im,r3dp")]
+    sets: Vec<String>,
     /// Also run the same ResNet + UNet step in PyTorch eager, from `perf/pytorch/train_step.py`, with
     /// the interpreter in `--python` (see `perf/pytorch/README.md` to set one up; never in CI).
     #[arg(long)]
@@ -45,6 +50,26 @@ pub struct Args {
     /// Internal: run the cases in this process at `--threads` and write histograms here.
     #[arg(long, hide = true)]
     worker: Option<PathBuf>,
+}
+
+/// The kernel sets compared side by side: label, kernels, stride-1 conv input gradient.
+const SETS: [(&str, Kernels, GradInput); 3] = [
+    ("candle", Kernels::Candle, GradInput::Correlate),
+    ("r3dp-col2im", Kernels::R3dp, GradInput::Col2im),
+    ("r3dp", Kernels::R3dp, GradInput::Correlate),
+];
+
+fn selected(a: &Args) -> Result<Vec<(&'static str, Kernels, GradInput)>> {
+    for name in &a.sets {
+        ensure!(
+            SETS.iter().any(|s| s.0 == name),
+            "--sets: unknown set {name:?} (expected some of candle, r3dp-col2im, r3dp)"
+        );
+    }
+    Ok(SETS
+        .into_iter()
+        .filter(|s| a.sets.iter().any(|n| n == s.0))
+        .collect())
 }
 
 /// Single numbers a worker reports beside its histograms (matmul rate, parameter counts).
@@ -354,24 +379,27 @@ fn worker(a: &Args, out: &Path) -> Result<()> {
         ("MVFF", Box::new(mvff_step)),
     ];
     let mut facts = Facts::new();
+    let sets = selected(a)?;
     facts.insert("matmul 1024³ GFLOP/s".into(), matmul_gflops()?);
     for (case, build) in &cases {
         if a.only.as_ref().is_some_and(|o| !case.contains(o.as_str())) {
             continue;
         }
-        for kernels in [Kernels::Candle, Kernels::R3dp] {
+        for &(set, kernels, gi) in &sets {
             r3dp_nn::set_kernels(kernels);
-            let name = format!("{} {case}", kernels.name());
+            r3dp_nn::conv::set_grad_input(gi);
+            let name = format!("{set} {case}");
             if let Err(e) = build().and_then(|s| measure(&mut h, &mut facts, &name, &s, a.iters)) {
                 errors.push(format!("{name}: {e:#}"));
             }
         }
     }
     if a.only.is_none() {
-        for kernels in [Kernels::Candle, Kernels::R3dp] {
+        for &(set, kernels, gi) in &sets {
             r3dp_nn::set_kernels(kernels);
+            r3dp_nn::conv::set_grad_input(gi);
             for l in layers(a.batch)? {
-                let name = format!("{} layer {}", kernels.name(), l.0);
+                let name = format!("{set} layer {}", l.0);
                 if let Err(e) = measure_layer(&mut h, &name, &l, a.iters) {
                     errors.push(format!("{name}: {e:#}"));
                 }
@@ -379,6 +407,7 @@ fn worker(a: &Args, out: &Path) -> Result<()> {
         }
     }
     r3dp_nn::set_kernels(Kernels::R3dp);
+    r3dp_nn::conv::set_grad_input(GradInput::Correlate);
     let text = serde_json::to_string(&(h.to_json(), errors, facts))?;
     write_atomic(out, text.as_bytes())?;
     Ok(())
@@ -432,9 +461,10 @@ pub fn run(a: Args) -> Result<()> {
     if let Some(out) = &a.worker {
         return worker(&a, out);
     }
+    let sets = selected(&a)?;
     let exe = std::env::current_exe()?;
     let mut report = format!(
-        "# Training step: candle's kernels (before) vs r3dp-nn's (after)\n\n\
+        "# Training step: candle's kernels, r3dp-nn's before #44 (col2im conv input gradient) and now\n\n\
          `cargo run --release -p r3dp-perf -- train-step --iters {} --batch {} --threads {}{}` — \
          p50 seconds over {} steps after one warm-up, f32, AdamW; each thread count in its own \
          process. ResNet-18-GN + UNet1D: width-16 ResNet-18-GN on {} × 2 views at {HEIGHT}×{WIDTH}, \
@@ -470,6 +500,7 @@ pub fn run(a: Args) -> Result<()> {
         if let Some(o) = &a.only {
             cmd.args(["--only", o]);
         }
+        cmd.args(["--sets", &a.sets.join(",")]);
         let status = cmd.status()?;
         if !status.success() {
             bail!("train-step worker at {t} thread(s) failed ({status})");
@@ -485,8 +516,8 @@ pub fn run(a: Args) -> Result<()> {
     let flops = 3.0 * resnet_conv_flops(a.batch * VIEWS);
     let _ = writeln!(
         report,
-        "| threads | case | kernels | forward | backward | backward / forward | optimizer | step | samples/s | step speed-up | GFLOP/s (ResNet convs) | matmul GFLOP/s |\n\
-         |---|---|---|---|---|---|---|---|---|---|---|---|"
+        "| threads | case | kernels | forward | backward | backward / forward | optimizer | step | samples/s | vs candle | vs r3dp-col2im | GFLOP/s (ResNet convs) | matmul GFLOP/s |\n\
+         |---|---|---|---|---|---|---|---|---|---|---|---|---|"
     );
     for &t in &a.threads {
         let mm = facts.get(&format!("{t}t matmul 1024³ GFLOP/s"));
@@ -497,8 +528,9 @@ pub fn run(a: Args) -> Result<()> {
             ("MVFF", 1),
         ] {
             let before = p50_s(&s, &format!("{t}t candle {case}: step"));
-            for k in [Kernels::Candle, Kernels::R3dp] {
-                let p = |ph: &str| p50_s(&s, &format!("{t}t {} {case}: {ph}", k.name()));
+            let col2im = p50_s(&s, &format!("{t}t r3dp-col2im {case}: step"));
+            for &(set, _, _) in &sets {
+                let p = |ph: &str| p50_s(&s, &format!("{t}t {set} {case}: {ph}"));
                 let Some(step) = p("step") else {
                     continue;
                 };
@@ -510,8 +542,7 @@ pub fn run(a: Args) -> Result<()> {
                 };
                 let _ = writeln!(
                     report,
-                    "| {t} | {case} | {} | {} | {} | {} | {} | {:.3} | {:.2} | {} | {gflops} | {} |",
-                    k.name(),
+                    "| {t} | {case} | {set} | {} | {} | {} | {} | {:.3} | {:.2} | {} | {} | {gflops} | {} |",
                     fmt_s(f),
                     fmt_s(b),
                     f.zip(b)
@@ -520,6 +551,7 @@ pub fn run(a: Args) -> Result<()> {
                     step,
                     samples as f64 / step,
                     before.map_or("-".into(), |b| format!("{:.2}×", b / step)),
+                    col2im.map_or("-".into(), |b| format!("{:.2}×", b / step)),
                     mm.map_or("-".into(), |m| format!("{m:.0}")),
                 );
             }
@@ -528,24 +560,26 @@ pub fn run(a: Args) -> Result<()> {
     let _ = writeln!(
         report,
         "\n## Per layer type (p50 seconds; forward, and backward alone)\n\n\
-         | threads | layer | candle forward | candle backward | r3dp forward | r3dp backward | backward speed-up |\n\
+         | threads | layer | kernels | forward | backward | backward / forward | backward vs candle |\n\
          |---|---|---|---|---|---|---|"
     );
     for &t in &a.threads {
         for (name, _, _) in layers(a.batch)? {
-            let p =
-                |k: Kernels, ph: &str| p50_s(&s, &format!("{t}t {} layer {name}: {ph}", k.name()));
-            let (cb, rb) = (p(Kernels::Candle, "backward"), p(Kernels::R3dp, "backward"));
-            let _ = writeln!(
-                report,
-                "| {t} | {name} | {} | {} | {} | {} | {} |",
-                fmt_s(p(Kernels::Candle, "forward")),
-                fmt_s(cb),
-                fmt_s(p(Kernels::R3dp, "forward")),
-                fmt_s(rb),
-                cb.zip(rb)
-                    .map_or("-".into(), |(c, r)| format!("{:.1}×", c / r)),
-            );
+            let p = |set: &str, ph: &str| p50_s(&s, &format!("{t}t {set} layer {name}: {ph}"));
+            let cb = p("candle", "backward");
+            for &(set, _, _) in &sets {
+                let (f, b) = (p(set, "forward"), p(set, "backward"));
+                let _ = writeln!(
+                    report,
+                    "| {t} | {name} | {set} | {} | {} | {} | {} |",
+                    fmt_s(f),
+                    fmt_s(b),
+                    f.zip(b)
+                        .map_or("-".into(), |(f, b)| format!("{:.2}", b / f)),
+                    cb.zip(b)
+                        .map_or("-".into(), |(c, r)| format!("{:.1}×", c / r)),
+                );
+            }
         }
     }
     if !errors.is_empty() {

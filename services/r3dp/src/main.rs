@@ -129,6 +129,7 @@ enum VggtCmd {
 }
 
 fn main() {
+    r3dp_nn::retain_freed_memory();
     let cmd = Cli::parse().cmd;
     r3dp_telemetry::init(cmd.log_name(), r3dp_telemetry::LogFormat::from_env());
     let result = match cmd {

@@ -149,14 +149,38 @@ fn ranges(n: usize) -> Vec<std::ops::Range<usize>> {
 }
 
 /// Forward: `(x (b, c, h, w), w (c_out, c·kh·kw))` → `y (b, c_out, ho, wo)`; per image one
-/// im2col into a buffer of its own and one gemm, images in parallel.
-struct Conv2dOp(Window);
+/// im2col into a buffer of its own and one gemm, images in parallel. Carries the input-gradient
+/// path its backward will take.
+struct Conv2dOp(Window, GradInput);
 
 /// `(x, dy)` → `dw (c_out, c·kh·kw)`: per image `dy_b · cols_bᵀ`, summed.
 struct Conv2dGradWeight(Window);
 
-/// `(dy, w)` → `dx (b, c, h, w)`: per image `col2im(wᵀ · dy_b)`.
-struct Conv2dGradInput(Window);
+/// `(dy, w)` → `dx (b, c, h, w)`: per image `col2im(wᵀ · dy_b)`, or for stride 1 the
+/// correlation of `dy` with the flipped kernel ([`GradInput`]).
+struct Conv2dGradInput(Window, GradInput);
+
+/// How conv2d computes its input gradient for stride-1 convolutions (the DPT head's and
+/// ResNet's 3×3 and 1×1 convs). Strided convolutions always take the col2im path.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum GradInput {
+    /// `dx = col2im(wᵀ · dy)` per image: a gemm whose inner dimension is only `c_out`, writing a
+    /// `c·kh·kw × positions` matrix that col2im then scatters back with `kh·kw` strided adds.
+    Col2im,
+    /// `dx = conv2d(dy, flip(w)ᵀ)` with padding `k − 1 − p` (the default): the same im2col + gemm
+    /// as the forward, inner dimension `c_out·kh·kw`, no scatter. Equal up to summation order.
+    Correlate,
+}
+
+thread_local! {
+    static GRAD_INPUT: std::cell::Cell<GradInput> = const { std::cell::Cell::new(GradInput::Correlate) };
+}
+
+/// Selects the stride-1 input-gradient path for graphs built on the calling thread (benchmarks
+/// and tests compare the two; the choice is fixed when the forward records the op).
+pub fn set_grad_input(g: GradInput) {
+    GRAD_INPUT.with(|c| c.set(g));
+}
 
 impl Window {
     fn forward<T: Real>(&self, x: &[T], w: &[T], c_out: usize) -> Vec<T> {
@@ -215,6 +239,31 @@ impl Window {
         dw
     }
 
+    /// The stride-1 input gradient as a forward convolution of `dy` (`c_out` channels, `ho × wo`)
+    /// with the kernel flipped in space and transposed in channels, padded by `k − 1 − pad`; `None`
+    /// where that does not apply (a stride, a non-square kernel, padding beyond `k − 1`).
+    fn grad_input_correlate<T: Real>(&self, dy: &[T], w: &[T], c_out: usize) -> Option<Vec<T>> {
+        if self.stride != 1 || self.kh != self.kw || self.pad + 1 > self.kh {
+            return None;
+        }
+        let (kh, kw) = (self.kh, self.kw);
+        let g = Window::new((c_out, self.ho, self.wo), (kh, kw), 1, kh - 1 - self.pad).ok()?;
+        debug_assert_eq!((g.ho, g.wo), (self.h, self.w));
+        // w[co][ci][ky][kx] → w'[ci][co][kh−1−ky][kw−1−kx].
+        let mut flipped = vec![T::ZERO; w.len()];
+        for co in 0..c_out {
+            for ci in 0..self.c {
+                for ky in 0..kh {
+                    for kx in 0..kw {
+                        flipped[((ci * c_out + co) * kh + (kh - 1 - ky)) * kw + (kw - 1 - kx)] =
+                            w[((co * self.c + ci) * kh + ky) * kw + kx];
+                    }
+                }
+            }
+        }
+        Some(g.forward(dy, &flipped, self.c))
+    }
+
     fn grad_input<T: Real>(&self, dy: &[T], w: &[T], c_out: usize) -> Vec<T> {
         let (n, k, img) = (self.positions(), self.patch(), self.c * self.h * self.w);
         let mut dx = vec![T::ZERO; dy.len() / (c_out * n) * img];
@@ -269,7 +318,7 @@ impl CustomOp2 for Conv2dOp {
         let g = self.0;
         let grad = grad.contiguous()?;
         let dx = if x.track_op() {
-            Some(grad.apply_op2_no_bwd(w, &Conv2dGradInput(g))?)
+            Some(grad.apply_op2_no_bwd(w, &Conv2dGradInput(g, self.1))?)
         } else {
             None
         };
@@ -319,11 +368,14 @@ impl CustomOp2 for Conv2dGradInput {
     ) -> Result<(CpuStorage, Shape)> {
         let g = self.0;
         let (b, c_out) = (l1.dims()[0], l1.dims()[1]);
-        let out = float_op!(
-            self.name(),
-            [(s1, l1, dy), (s2, l2, w)],
-            g.grad_input(dy, w, c_out)
-        );
+        let mode = self.1;
+        let out = float_op!(self.name(), [(s1, l1, dy), (s2, l2, w)], {
+            match mode {
+                GradInput::Correlate => g.grad_input_correlate(dy, w, c_out),
+                GradInput::Col2im => None,
+            }
+            .unwrap_or_else(|| g.grad_input(dy, w, c_out))
+        });
         Ok((out, Shape::from((b, g.c, g.h, g.w))))
     }
 }
@@ -372,10 +424,11 @@ pub fn conv2d(
             x.contiguous()?,
             w.contiguous()?.reshape((c_out, g.patch()))?,
         );
+        let op = Conv2dOp(g, GRAD_INPUT.with(std::cell::Cell::get));
         if tracked {
-            x.apply_op2(&w, Conv2dOp(g))?
+            x.apply_op2(&w, op)?
         } else {
-            x.apply_op2_no_bwd(&w, &Conv2dOp(g))?
+            x.apply_op2_no_bwd(&w, &op)?
         }
     } else {
         x.conv2d(&w.contiguous()?, padding, stride, 1, 1)?
@@ -754,9 +807,16 @@ mod tests {
     }
 
     /// (h, w, kernel, stride, padding): odd and even sizes, the ResNet stem, its 3×3 stride-2
-    /// convolutions and 1×1 downsamples, and the DPT head's odd patch grids.
-    const CONV2D_CASES: [(usize, usize, usize, usize, usize); 7] = [
+    /// convolutions and 1×1 downsamples, the DPT head's odd patch grids, and stride-1 convs whose
+    /// input gradient is a correlation (3×3 odd, unpadded 3×3, 5×5, 1×1) or cannot be one (a 1×1
+    /// padded by 1).
+    const CONV2D_CASES: [(usize, usize, usize, usize, usize); 12] = [
         (8, 8, 3, 1, 1),
+        (7, 9, 3, 1, 1),
+        (9, 6, 3, 1, 0),
+        (6, 7, 5, 1, 2),
+        (5, 6, 1, 1, 0),
+        (4, 5, 1, 1, 1),
         (7, 6, 3, 2, 1),
         (9, 16, 3, 2, 1),
         (9, 15, 3, 2, 1),
@@ -821,6 +881,43 @@ mod tests {
                 .backward()
                 .unwrap();
             assert_eq!(g.get(x).unwrap().dims(), x.dims());
+        }
+    }
+
+    /// The stride-1 input gradient as a correlation equals the col2im one it replaced, in f64
+    /// (up to summation order) and in f32 (within rounding), at every case and batch size.
+    #[test]
+    fn conv2d_grad_input_by_correlation_equals_col2im() {
+        for (h, w, k, stride, pad) in CONV2D_CASES {
+            for batch in [1, 3] {
+                let case = format!("{h}×{w} k{k} s{stride} p{pad} batch {batch}");
+                let x = Var::from_tensor(&t64(12, &[batch, 3, h, w])).unwrap();
+                let wt = Var::from_tensor(&t64(13, &[4, 3, k, k])).unwrap();
+                let dx = |mode, dt: DType| {
+                    set_grad_input(mode);
+                    let (xd, wd) = (
+                        x.as_tensor().to_dtype(dt).unwrap(),
+                        wt.as_tensor().to_dtype(dt).unwrap(),
+                    );
+                    let xd = Var::from_tensor(&xd).unwrap();
+                    let y = conv2d(xd.as_tensor(), &wd, None, stride, pad).unwrap();
+                    set_grad_input(GradInput::Correlate);
+                    let r = t64(14, y.dims()).to_dtype(dt).unwrap();
+                    let g = (y * r).unwrap().sum_all().unwrap().backward().unwrap();
+                    g.get(&xd).unwrap().to_dtype(DType::F64).unwrap()
+                };
+                let (a, b) = (
+                    dx(GradInput::Correlate, DType::F64),
+                    dx(GradInput::Col2im, DType::F64),
+                );
+                assert_eq!(a.dims(), &[batch, 3, h, w], "{case}");
+                assert!(max_abs(&a, &b) < 1e-12, "{case}: {}", max_abs(&a, &b));
+                let (c, d) = (
+                    dx(GradInput::Correlate, DType::F32),
+                    dx(GradInput::Col2im, DType::F32),
+                );
+                assert!(max_abs(&c, &d) < 1e-4, "{case}: f32 {}", max_abs(&c, &d));
+            }
         }
     }
 

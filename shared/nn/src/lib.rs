@@ -52,6 +52,39 @@ impl Kernels {
     }
 }
 
+/// Makes glibc's malloc keep freed tensor buffers for reuse instead of handing them back to the
+/// kernel, and returns whether it did.
+///
+/// Every candle op allocates its output. glibc serves blocks above its mmap threshold (128 KiB at
+/// first, raised only as far as the largest block freed so far) with a fresh `mmap` and unmaps
+/// them on `free`, and trims the heap top beyond 128 KiB; so a training step of the policy
+/// page-faulted in most of its activations and gradients anew on every op, zeroed by the kernel
+/// under the process's memory lock — about 8 % of a one-thread step's samples were in the page
+/// fault path, and with two threads contending for that lock the step ran 1.2–1.4× slower
+/// (`perf/RESULTS.md`, #44). Raising the mmap threshold to glibc's maximum (32 MiB: every
+/// activation of the policy and the VGGT step lies below it) and the trim threshold to 1 GiB lets
+/// freed blocks be reused. The cost is that resident memory stays near its peak instead of
+/// falling between steps. Set `R3DP_KEEP_FREED_MEMORY=0` to keep glibc's defaults (the
+/// benchmark's "before"). Call it first thing in `main`; elsewhere than glibc it does nothing.
+pub fn retain_freed_memory() -> bool {
+    if std::env::var("R3DP_KEEP_FREED_MEMORY").is_ok_and(|v| v == "0") {
+        return false;
+    }
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        // SAFETY: mallopt only sets allocator parameters; both values are in glibc's range
+        // (M_MMAP_THRESHOLD ≤ HEAP_MAX_SIZE / 2 = 32 MiB on 64-bit).
+        unsafe {
+            libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20) == 1
+                && libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30) == 1
+        }
+    }
+    #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+    {
+        false
+    }
+}
+
 thread_local! {
     static KERNELS: Cell<Kernels> = const { Cell::new(Kernels::R3dp) };
 }
