@@ -41,3 +41,13 @@ where
     serde_json::from_slice(&out.stdout)
         .with_context(|| format!("{} printed no JSON", script.display()))
 }
+
+/// A seeded standard-normal f32 tensor of `shape` on the CPU (benchmark inputs and weights).
+pub fn randn(seed: u64, shape: &[usize]) -> Result<candle_core::Tensor> {
+    let n = shape.iter().product();
+    Ok(candle_core::Tensor::from_vec(
+        r3dp_nn::init::randn_f32(seed, n),
+        shape,
+        &candle_core::Device::Cpu,
+    )?)
+}

@@ -12,9 +12,11 @@
 //! for our f32, our f64 and PyTorch's f32. Never in CI (PyTorch and the upstream source come from
 //! outside the repo: `perf/pytorch/README.md`).
 
+use crate::common::randn;
 use anyhow::{Context, Result, ensure};
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
+use r3dp_models::dinov2::PATCH;
 use r3dp_models::vggt::{AggregatorOutput, Config, DptHead, PATCH_START_IDX};
 use std::collections::{BTreeMap, HashMap};
 use std::fmt::Write as _;
@@ -91,7 +93,7 @@ fn gradients(
         dino_patch_tokens: Tensor::zeros((1, 1, 1), dtype, &Device::Cpu)?,
         grid: (gh, gw),
     };
-    let (depth, conf) = head.forward(&out, gh * 14, gw * 14)?;
+    let (depth, conf) = head.forward(&out, gh * PATCH, gw * PATCH)?;
     let loss = ((&depth * r.0.to_dtype(dtype)?)?.sum_all()?
         + (&conf * r.1.to_dtype(dtype)?)?.sum_all()?)?;
     let g = loss.backward()?;
@@ -133,40 +135,21 @@ pub fn run(a: Args) -> Result<()> {
     for (k, v) in vm.data().lock().expect("varmap lock").iter() {
         let mut t = v.as_tensor().clone();
         if k.starts_with("depth_head.norm.") {
-            let jitter = Tensor::from_vec(
-                r3dp_nn::init::randn_f32(k.len() as u64, t.elem_count()),
-                t.shape(),
-                &dev,
-            )?;
+            let jitter = randn(k.len() as u64, t.dims())?;
             t = (t + (jitter * 0.3)?)?;
         }
         weights.insert(k.clone(), t);
     }
-    let (h, w) = (gh * 14, gw * 14);
+    let (h, w) = (gh * PATCH, gw * PATCH);
     let tokens: BTreeMap<usize, Tensor> = TAPS
         .iter()
         .map(|&l| {
-            let n = a.views * (PATCH_START_IDX + gh * gw) * 2 * cfg.embed_dim;
-            Ok((
-                l,
-                Tensor::from_vec(
-                    r3dp_nn::init::randn_f32(a.seed * 1000 + 100 + l as u64, n),
-                    (a.views, PATCH_START_IDX + gh * gw, 2 * cfg.embed_dim),
-                    &dev,
-                )?,
-            ))
+            let shape = [a.views, PATCH_START_IDX + gh * gw, 2 * cfg.embed_dim];
+            Ok((l, randn(a.seed * 1000 + 100 + l as u64, &shape)?))
         })
         .collect::<Result<_>>()?;
-    let r1 = Tensor::from_vec(
-        r3dp_nn::init::randn_f32(a.seed * 1000 + 201, a.views * h * w),
-        (a.views, h, w),
-        &dev,
-    )?;
-    let r2 = Tensor::from_vec(
-        r3dp_nn::init::randn_f32(a.seed * 1000 + 202, a.views * h * w),
-        (a.views, h, w),
-        &dev,
-    )?;
+    let r1 = randn(a.seed * 1000 + 201, &[a.views, h, w])?;
+    let r2 = randn(a.seed * 1000 + 202, &[a.views, h, w])?;
     let g32 = gradients(&cfg, &weights, &tokens, (&r1, &r2), (gh, gw), DType::F32)?;
     let g64 = gradients(&cfg, &weights, &tokens, (&r1, &r2), (gh, gw), DType::F64)?;
     let rel = |k: &str| -> Result<f64> {

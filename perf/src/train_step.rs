@@ -19,6 +19,8 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+use crate::common::randn;
+
 #[derive(clap::Args)]
 pub struct Args {
     /// Timed steps per case (after one warm-up step).
@@ -86,15 +88,6 @@ const RESNET_WIDTH: usize = 16;
 struct Step<'a> {
     vars: Vec<Var>,
     forward: Box<dyn Fn() -> Result<Tensor> + 'a>,
-}
-
-fn randn(seed: u64, shape: &[usize]) -> Result<Tensor> {
-    let n = shape.iter().product();
-    Ok(Tensor::from_vec(
-        r3dp_nn::init::randn_f32(seed, n),
-        shape,
-        &Device::Cpu,
-    )?)
 }
 
 fn images(seed: u64, n: usize) -> Result<Tensor> {
